@@ -4,15 +4,20 @@
 
 # ---------------------------------------------------------------- build: the virtualenv
 FROM python:3.11-slim-bookworm AS build
+# A C compiler for the Cython kernels (app/pipeline/kernels); the runtime stage has none.
+RUN apt-get update \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends gcc libc6-dev \
+ && rm -rf /var/lib/apt/lists/*
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 # Same path as in the runtime stage: a venv's scripts hard-code their interpreter path.
 RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /src
-# Dependencies in their own layer (a placeholder package stands in for app/), so editing app/
-# rebuilds only the last layer instead of downloading open3d and onnxruntime again.
-COPY pyproject.toml README.md ./
+# Dependencies in their own layer (a placeholder package stands in for app/; it has no kernels,
+# so setup.py compiles nothing yet), so editing app/ rebuilds only the last layer instead of
+# downloading open3d and onnxruntime again.
+COPY pyproject.toml setup.py README.md ./
 RUN mkdir app && touch app/__init__.py \
  && pip install . \
  && pip uninstall -y lidarseg \

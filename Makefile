@@ -37,12 +37,14 @@ $(VENV)/bin/activate:
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 
-# Stamp files so that a changed pyproject.toml reinstalls.
-$(VENV)/.installed: pyproject.toml | $(VENV)/bin/activate
+# Stamp files so that a changed pyproject.toml, setup.py or kernel source reinstalls (the
+# install compiles app/pipeline/kernels/*.pyx with the machine's C compiler).
+KERNEL_SOURCES := $(wildcard app/pipeline/kernels/*.pyx)
+$(VENV)/.installed: pyproject.toml setup.py $(KERNEL_SOURCES) | $(VENV)/bin/activate
 	$(PIP) install -q -e .
 	touch $@
 
-$(VENV)/.installed-test: pyproject.toml | $(VENV)/bin/activate
+$(VENV)/.installed-test: pyproject.toml setup.py $(KERNEL_SOURCES) | $(VENV)/bin/activate
 	$(PIP) install -q -e '.[test]'
 	touch $@ $(VENV)/.installed
 

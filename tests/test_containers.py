@@ -330,7 +330,7 @@ def test_dockerfile_installs_the_package_not_editable(dockerfile: list[Instructi
         assert not re.search(r"pip install[^&]*\s(-e|--editable)\s", a), a
         assert "[test]" not in a and "[fit]" not in a, a
     copies = " ".join(i.args for i in dockerfile if i.keyword == "COPY")
-    for src in ("pyproject.toml", "README.md", "app/"):
+    for src in ("pyproject.toml", "setup.py", "README.md", "app/"):
         assert src in copies, src
 
 
@@ -425,7 +425,8 @@ def test_dockerignore_keeps_every_copy_source_and_drops_local_clutter(
             continue
         words = [w for w in i.args.split() if not w.startswith("--")]
         sources += [w.rstrip("/") for w in words[:-1]]
-    assert {"pyproject.toml", "README.md", "app", "model_store", "deploy/entrypoint.py"} <= set(
+    assert {"pyproject.toml", "setup.py", "README.md", "app", "model_store",
+            "deploy/entrypoint.py"} <= set(
         sources
     )
     for src in sources:
@@ -437,6 +438,8 @@ def test_dockerignore_keeps_every_copy_source_and_drops_local_clutter(
         ".git/HEAD",
         ".env",
         "app/__pycache__/scan.cpython-311.pyc",
+        "app/pipeline/kernels/normals.cpython-311-x86_64-linux-gnu.so",
+        "app/pipeline/kernels/normals.c",
         "app/formats/x.pyc",
         "lidarseg.egg-info/PKG-INFO",
         ".pytest_cache/v/x",

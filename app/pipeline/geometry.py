@@ -64,6 +64,8 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import BadInput, InvalidParameter
+from app.pipeline.kernels import normals as _kernels
+from app.pipeline.kernels import points as _points
 from app.profiles import NormalParams
 from app.scan import Grid, Scan
 
@@ -131,6 +133,55 @@ def beam_directions(xyz: F32, rng: F32) -> F32:
             np.divide(xyz[:, k], den, out=out[:, k])
     if not np.isfinite(out).all():
         out[~usable] = 0.0  # inf / inf and NaN / inf are NaN, not 0
+    return out
+
+
+@dataclass(frozen=True)
+class PreparedPoints:
+    """Per-point quantities of a scan before any neighbourhood (all (N,) unless noted).
+
+    rng: float32 metres. intensity: float32 ``intensity * scale``. finite: bool, range and
+    scaled intensity finite. valid: bool, finite, within the profile's range limits and
+    intensity >= 0. beams: (N, 3) float32 unit beam vectors ``xyz / R``, zeros where not valid.
+    """
+
+    rng: F32
+    intensity: F32
+    finite: Bool
+    valid: Bool
+    beams: F32
+
+
+def prepare_points(
+    xyz: F32, intensity: F32, scale: float, min_range_m: float, max_range_m: float
+) -> PreparedPoints:
+    """Range, scaled intensity, validity and beam vector of every point in one compiled pass.
+
+    The same bits as :func:`ranges`, ``intensity * float32(scale)``, the float32 range
+    comparisons and :func:`beam_directions` of the zeroed invalid points (measured 0.35 ms
+    against 5.2 ms of numpy passes and copies on the 131,072-point scan).
+
+    Args:
+        xyz: (N, 3) float32 metres, any strides. intensity: (N,) float32, any stride.
+        scale: factor to the profile's intensity units. min_range_m, max_range_m: metres.
+    Returns:
+        :class:`PreparedPoints`.
+    """
+    _check_points(xyz)
+    _check_same_length(xyz.shape[0], intensity=intensity)
+    n = xyz.shape[0]
+    out = PreparedPoints(
+        rng=np.empty(n, dtype=np.float32),
+        intensity=np.empty(n, dtype=np.float32),
+        finite=np.empty(n, dtype=np.bool_),
+        valid=np.empty(n, dtype=np.bool_),
+        beams=np.empty((n, 3), dtype=np.float32),
+    )
+    _points.prepare_points(
+        np.asarray(xyz, dtype=np.float32), np.asarray(intensity, dtype=np.float32),
+        float(np.float32(scale)), min_range_m, max_range_m, out.rng, out.intensity,
+        out.finite.view(np.uint8), out.valid.view(np.uint8), out.beams,
+    )
     return out
 
 
@@ -273,11 +324,13 @@ def _sweep(w: int, stride: int) -> npt.NDArray[np.complex128]:
 
 
 def _unit_xy(xyz: np.ndarray, valid: np.ndarray) -> npt.NDArray[np.complex128]:
-    """Horizontal unit directions x + iy (rows, cols) of an image block; 0 where invalid."""
-    z = xyz[..., 0] + 1j * xyz[..., 1].astype(np.float64)
-    mag = np.abs(z)
-    use = valid & (mag > 0) & np.isfinite(mag)
-    return np.where(use, z / np.where(use, mag, 1.0), 0.0)
+    """Horizontal unit directions x + iy (rows, cols) of an image block; 0 where invalid
+    (invalid points' coordinates may be anything, NaN and inf included)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        z = xyz[..., 0] + 1j * xyz[..., 1].astype(np.float64)
+        mag = np.abs(z)
+        use = valid & (mag > 0) & np.isfinite(mag)
+        return np.where(use, z / np.where(use, mag, 1.0), 0.0)
 
 
 class _Layout:
@@ -489,127 +542,6 @@ class _BandOps:
         out &= tmp
         return out
 
-    def pair_mean(
-        self, values: np.ndarray, offsets: list[tuple[int, int]], gates: dict[int, np.ndarray],
-        out: np.ndarray,
-    ) -> None:
-        """``out`` = depth-gated point-symmetric mean of padded ``values`` over the centre and
-        the pairs (o, -o) for o in ``offsets``; a pair enters only when both members pass
-        the gate, so a locally linear profile stays unbiased. ``gates`` maps an index i to
-        a buffer that receives the gate of ``offsets[i]`` (and -i - 1 for ``-offsets[i]``).
-        """
-        np.copyto(out, self.band.view(values, 0, 0))
-        count = self.f32("count")  # pairs used; the mean's divisor is 1 + 2 count
-        count[...] = 0.0
-        both = self.boolean("both")
-        other = self.boolean("other")
-        pair = self.f32("pair")
-        for i, (dr, dc) in enumerate(offsets):
-            ga = self.gate(dr, dc, gates.get(i, both))
-            gb = self.gate(-dr, -dc, gates.get(-i - 1, other))
-            np.logical_and(ga, gb, out=both)
-            np.add(self.band.view(values, dr, dc), self.band.view(values, -dr, -dc), out=pair)
-            pair *= both
-            out += pair
-            count += both
-        count *= 2.0
-        count += 1.0
-        out /= count
-
-
-def _smooth_points(
-    ws: _Workspace, rp: np.ndarray, xt: np.ndarray, lay: _Layout, bands: list[_Band],
-    max_range_jump: float, half_cols: int, direct: np.ndarray, vertical: np.ndarray | None,
-) -> np.ndarray:
-    """Points moved along their own rays to a smoothed range, padded (3, total) float32.
-
-    The range is averaged with depth gates and point-symmetric pairs, separably: over
-    ±``half_cols`` columns of the same beam, then over the beams above and below. LiDAR
-    noise is range noise, so moving each point along its ray removes it without touching
-    the (precise) beam directions. ``xt`` (3, N + 1) are the scan's points (channel-first,
-    plus the invalid sentinel); each band gathers only its own cells. Also fills ``direct``
-    (4, length) with the gates of the neighbours (0, 1), (0, -1), (1, 0), (-1, 0).
-    """
-    total = lay.idx.size
-    rh = ws.get("rh", (total,))
-    rh[: lay.start] = 0.0
-    rh[lay.start + lay.length :] = 0.0
-    horizontal = [(0, dc) for dc in range(1, half_cols + 1)]
-    for band in bands:
-        ops = _BandOps(ws, rp, band, max_range_jump, vertical)
-        gates = {0: direct[0, band.a : band.b], -1: direct[1, band.a : band.b]}
-        ops.pair_mean(rp, horizontal, gates, band.view(rh, 0, 0))
-    xs = ws.get("xs", (3, total))
-    xs[:, : lay.start] = 0.0
-    xs[:, lay.start + lay.length :] = 0.0
-    for band in bands:
-        ops = _BandOps(ws, rp, band, max_range_jump, vertical)
-        gates = {0: direct[2, band.a : band.b], -1: direct[3, band.a : band.b]}
-        r_s = ops.f32("r_s")
-        ops.pair_mean(rh, [(1, 0)], gates, r_s)
-        # ratio = smoothed / measured range; 0 at invalid cells (r_s = r_c = 0 there).
-        r_c = band.view(rp, 0, 0)
-        zero = ops.boolean("both")
-        np.equal(r_c, 0, out=zero)
-        denom = ops.f32("denom")
-        np.add(r_c, zero, out=denom)
-        r_s /= denom
-        x_c = band.view(xs, 0, 0)
-        np.take(xt, band.view(lay.idx, 0, 0), axis=1, out=x_c)
-        x_c *= r_s
-    return xs
-
-
-def _tangent_normals(
-    ws: _Workspace, xp: np.ndarray, band: _Band, direct: np.ndarray, n_out: np.ndarray,
-    ok_out: Bool,
-) -> None:
-    """Unit normals th x tv of a band, oriented to the sensor, written point-major into
-    ``n_out`` (m, 3) with ``ok_out`` (m,).
-
-    Central differences when both neighbours are usable, one-sided otherwise:
-    ``t = g+ (x+ - x) + g- (x - x-)``. ok needs a horizontal and a vertical tangent that
-    are not (nearly) parallel: ``|th x tv|² > 1e-6 (th · tv)²`` (by Lagrange's identity,
-    sin² of their angle > ~1e-6).
-    """
-    m = band.b - band.a
-    x = band.view(xp, 0, 0)
-    dirs = direct[:, band.a : band.b]
-
-    def buf(name: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
-        return ws.get(name, (*shape[:-1], band.cap), dtype)[..., :m]
-
-    has = buf("t_has", (m,), np.bool_)
-    tmp = buf("t_tmp3", (3, m))
-    mask = buf("t_mask", (m,))
-    tangents = []
-    for k, (plus, minus) in enumerate((((0, 1), (0, -1)), ((1, 0), (-1, 0)))):
-        t = np.subtract(band.view(xp, *plus), x, out=buf(f"t_{k}", (3, m)))
-        mask[...] = dirs[2 * k]
-        t *= mask
-        np.subtract(x, band.view(xp, *minus), out=tmp)
-        mask[...] = dirs[2 * k + 1]
-        tmp *= mask
-        t += tmp
-        tangents.append(t)
-    np.logical_or(dirs[0], dirs[1], out=ok_out)
-    np.logical_or(dirs[2], dirs[3], out=has)
-    ok_out &= has
-    th, tv = tangents
-    n = buf("t_n", (3, m))
-    t1 = buf("t_tmp", (m,))
-    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-        np.multiply(th[j], tv[k], out=n[i])
-        np.multiply(th[k], tv[j], out=t1)
-        n[i] -= t1
-    nn = np.einsum("il,il->l", n, n, out=buf("t_nn", (m,)))
-    td = np.einsum("il,il->l", th, tv, out=buf("t_td", (m,)))
-    td *= td
-    td *= np.float32(1e-6)
-    np.greater(nn, td, out=has)
-    ok_out &= has
-    _normalise_towards_sensor(n, nn, ok_out, x, buf("t_inv", (m,)), buf("t_dot", (m,)), n_out)
-
 
 def _normalise_towards_sensor(
     n: np.ndarray, nn: np.ndarray, ok: Bool, x: np.ndarray, inv: np.ndarray, dot: np.ndarray,
@@ -754,9 +686,7 @@ def _organised_flat(
     half_cols = _smooth_half_cols(grid.cols)
     pr, pc = _padding(method, half_cols)
     lay = _layout(grid, tuple(int(s) for s in shifts), wrap, pr, pc)
-    return _normals_on_layout(
-        xyz, rng, valid, finite_rng, lay, max_range_jump, method, half_cols, vertical
-    )
+    return _normals_on_layout(xyz, rng, valid, lay, max_range_jump, method, half_cols, vertical)
 
 
 def _padding(method: OrganisedMethod, half_cols: int) -> tuple[int, int]:
@@ -767,61 +697,70 @@ def _padding(method: OrganisedMethod, half_cols: int) -> tuple[int, int]:
 
 
 def _normals_on_layout(
-    xyz: F32, rng: F32, valid: Bool, finite_rng: bool, lay: _Layout, max_range_jump: float,
+    xyz: F32, rng: F32, valid: Bool, lay: _Layout, max_range_jump: float,
     method: OrganisedMethod, half_cols: int, vertical: np.ndarray | None,
 ) -> tuple[F32, Bool]:
     """The organised estimator on a prepared layout: (N, 3) f32 normals and (N,) bool ok of
-    the N scan points (``valid`` already includes ``rng > 0``; ``finite_rng``: every range
-    is finite)."""
+    the N scan points (``valid`` already implies a finite ``rng > 0``).
+
+    "smooth" and "cross" run in the compiled kernels (:mod:`app.pipeline.kernels.normals`,
+    one pass per stage, 1.5 ms instead of ~11 ms of numpy passes on the 131,072-point scan);
+    "pca" is the numpy reference estimator, band by band.
+    """
     n_pts = xyz.shape[0]
     total = lay.idx.size
-    bands = lay.bands()
-
+    valid_u8 = valid.view(np.uint8)
     with _workspace() as ws:
-        # Gather into the padded image; one extra point (index N, range 0 = invalid) fills
-        # the padding. Invalid points get range 0 (and x = 0 if they are not finite).
-        rt = ws.get("rt", (n_pts + 1,))
-        if finite_rng:
-            np.multiply(rng, valid, out=rt[:n_pts])
-        else:
-            rt[:n_pts] = 0.0
-            np.copyto(rt[:n_pts], rng, where=valid)
-        rt[n_pts] = 0.0
-        rp = np.take(rt, lay.idx, out=ws.get("rp", (total,)))
-        xt = ws.get("xt", (3, n_pts + 1))
-        xt[:, :n_pts] = xyz.T
-        xt[:, n_pts] = 0.0
-        if not np.isfinite(xt).all():
-            np.copyto(xt[:, :n_pts], np.float32(0.0), where=~valid)
-        if method != "smooth":
-            xp = np.take(xt, lay.idx, axis=1, out=ws.get("xp", (3, total)))
-
-        n_pm = ws.get("n_pm", (lay.length, 3))
-        ok = ws.get("ok", (lay.length,), np.bool_)
+        rp = ws.get("rp", (total,))
+        _kernels.gather_ranges(rng, valid_u8, lay.idx, rp)
         if method == "pca":
-            for band in bands:
-                ops = _BandOps(ws, rp, band, max_range_jump, vertical)
-                _pca_normals(ops, xp, n_pm[band.a : band.b], ok[band.a : band.b])
+            return _pca_on_layout(ws, xyz, valid, rp, lay, max_range_jump, vertical)
+        lo_f, hi_f = np.float32(1.0 - max_range_jump), np.float32(1.0 + max_range_jump)
+        if vertical is None:
+            vlo = np.full((2, lay.h), lo_f, dtype=np.float32)
+            vhi = np.full((2, lay.h), hi_f, dtype=np.float32)
         else:
-            direct = ws.get("direct", (4, lay.length), np.bool_)
-            if method == "smooth":
-                # All bands are smoothed before any tangent: tangents read the next rows.
-                xp = _smooth_points(
-                    ws, rp, xt, lay, bands, max_range_jump, half_cols, direct, vertical
-                )
-            else:
-                for band in bands:
-                    ops = _BandOps(ws, rp, band, max_range_jump, vertical)
-                    for i, o in enumerate(((0, 1), (0, -1), (1, 0), (-1, 0))):
-                        ops.gate(*o, direct[i, band.a : band.b])
-            for band in bands:
-                _tangent_normals(
-                    ws, xp, band, direct, n_pm[band.a : band.b], ok[band.a : band.b]
-                )
-        # Gather whole 12-byte rows back into the scan's order (fresh arrays: they escape).
-        rows = n_pm.view(np.dtype((np.void, 12))).reshape(lay.length)
-        out = np.take(rows, lay.back).view(np.float32).reshape(n_pts, 3)
-        return out, np.take(ok, lay.back)
+            # Same float32 arithmetic as r_c * (1 -+ j) on a float32 j array.
+            vj = np.asarray(vertical, dtype=np.float32)
+            vlo, vhi = np.float32(1.0) - vj, np.float32(1.0) + vj
+        rs = ws.get("rs", (lay.length,))
+        direct = ws.get("direct", (4, lay.length), np.uint8)
+        _kernels.smooth_ranges(
+            rp, vlo, vhi, lo_f, hi_f, lay.start, lay.length, lay.wp,
+            half_cols if method == "smooth" else 0, ws.get("rh", (total,)), rs, direct,
+        )
+        xs = ws.get("xs", (3, total))
+        _kernels.moved_points(xyz, valid_u8, lay.idx, rs, lay.start, lay.length, xs)
+        # Fresh output arrays: they escape the workspace.
+        normals = np.empty((n_pts, 3), dtype=np.float32)
+        ok = np.empty(n_pts, dtype=np.bool_)
+        _kernels.tangent_normals(
+            xs, direct, lay.back, lay.start, lay.wp, ws.get("n_pm", (lay.length, 3)),
+            ws.get("ok", (lay.length,), np.uint8), normals, ok.view(np.uint8),
+        )
+        return normals, ok
+
+
+def _pca_on_layout(
+    ws: _Workspace, xyz: F32, valid: Bool, rp: np.ndarray, lay: _Layout, max_range_jump: float,
+    vertical: np.ndarray | None,
+) -> tuple[F32, Bool]:
+    """The "pca" estimator band by band on padded ranges ``rp``; scan-order outputs."""
+    n_pts = xyz.shape[0]
+    xt = ws.get("xt", (3, n_pts + 1))
+    xt[:, :n_pts] = xyz.T
+    xt[:, n_pts] = 0.0
+    np.copyto(xt[:, :n_pts], np.float32(0.0), where=~valid)
+    xp = np.take(xt, lay.idx, axis=1, out=ws.get("xp", (3, lay.idx.size)))
+    n_pm = ws.get("n_pm", (lay.length, 3))
+    ok = ws.get("ok", (lay.length,), np.bool_)
+    for band in lay.bands():
+        ops = _BandOps(ws, rp, band, max_range_jump, vertical)
+        _pca_normals(ops, xp, n_pm[band.a : band.b], ok[band.a : band.b])
+    # Gather whole 12-byte rows back into the scan's order (fresh arrays: they escape).
+    rows = n_pm.view(np.dtype((np.void, 12))).reshape(lay.length)
+    out = np.take(rows, lay.back).view(np.float32).reshape(n_pts, 3)
+    return out, np.take(ok, lay.back)
 
 
 def organised_normals(
@@ -1186,9 +1125,8 @@ def projected_normals(
         r_own = rng[own]
         same = np.abs(rng[proj.shared] - r_own) < np.float32(max_range_jump) * r_own
         placed[proj.shared[same]] = True
-    finite_rng = bool(np.isfinite(rng).all())
     normals, ok = _normals_on_layout(
-        xyz, rng, placed, finite_rng, lay, max_range_jump, method, half_cols,
+        xyz, rng, placed & np.isfinite(rng) & (rng > 0), lay, max_range_jump, method, half_cols,
         proj.vertical_jumps(max_range_jump),
     )
     # Points in no cell (invalid, or shared across a depth jump) read cell 0: clear them.

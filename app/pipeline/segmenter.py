@@ -28,12 +28,7 @@ from app.pipeline.alpha import AlphaModel, GeometricAlpha
 from app.pipeline.calibration import calibrated_intensity
 from app.pipeline.classify import ModeClassifier, ModeTable
 from app.pipeline.fused import FusedClassifier, FusedModel
-from app.pipeline.geometry import (
-    beam_directions,
-    estimate_normals,
-    grid_is_plausible,
-    ranges,
-)
+from app.pipeline.geometry import estimate_normals, grid_is_plausible, prepare_points, take_rows
 from app.profiles import CLASS_NAMES, QModel, SensorProfile
 from app.scan import Grid, Scan
 
@@ -214,30 +209,22 @@ class Segmenter:
         p = self.profile
         scale = self.resolve_scale(scan, intensity_scale)
         scan = self.organise(scan)
-        xyz = scan.xyz
-        with np.errstate(invalid="ignore", over="ignore"):
-            intensity = scan.intensity * np.float32(scale)
-            rng = ranges(xyz)
-            finite = np.isfinite(rng) & np.isfinite(intensity)
-            valid = finite & (rng >= p.min_range_m) & (rng <= p.max_range_m) & (intensity >= 0)
+        pts = prepare_points(scan.xyz, scan.intensity, scale, p.min_range_m, p.max_range_m)
+        rng, valid, finite, beams = pts.rng, pts.valid, pts.finite, pts.beams
+        intensity = pts.intensity
         if self.q is not None:
             intensity = intensity * self.q(np.where(finite, rng, 0.0))
         clock.lap("prepare")
 
-        safe_xyz = np.where(valid[:, None], xyz, 0.0).astype(np.float32, copy=False)
-        safe_rng = np.where(valid, rng, 0.0).astype(np.float32, copy=False)
-        # Invalid points are zeroed so that no NaN/1e30 coordinate reaches the neighbour search.
-        normals, normal_ok = estimate_normals(
-            Scan(safe_xyz, scan.intensity, scan.grid), safe_rng, valid, p.normals
-        )
-        beams = beam_directions(safe_xyz, safe_rng)
+        # Invalid points' coordinates (NaN, 1e30, ...) are never read by the estimators.
+        normals, normal_ok = estimate_normals(scan, rng, valid, p.normals)
         clock.lap("normals")
 
         selected = valid & normal_ok & (rng > p.near_range_m)
         idx = np.flatnonzero(selected)
         alpha = np.full(len(scan), np.nan, dtype=np.float32)
         alpha_model = _GEOMETRIC if geometric_alpha else self.alpha_model
-        alpha[idx] = alpha_model.predict(normals[idx], beams[idx])
+        alpha[idx] = alpha_model.predict(take_rows(normals, idx), take_rows(beams, idx))
         clock.lap("alpha")
         reflectivity = np.full(len(scan), np.nan, dtype=np.float32)
         reflectivity[idx] = calibrated_intensity(

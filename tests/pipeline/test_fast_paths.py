@@ -2,10 +2,12 @@
 
 The straightforward path is spelled out here, independently of the optimised code:
 
-* ``ranges``: ``sqrt(einsum("ij,ij->i", x, x))``; beam vectors: a masked divide into zeros;
-* organised normals ("smooth"): whole-image numpy on the destaggered (H, W) range image, every
-  neighbour by ``np.roll`` (columns wrap) or a zero-padded row shift — no cached index maps, no
-  bands, no scratch workspaces, no flat padded layout;
+* point preparation: ``sqrt(einsum("ij,ij->i", x, x))`` ranges, numpy masks for validity,
+  beam vectors by a masked divide of the zeroed invalid points into zeros (the served code
+  does it in one compiled pass, :func:`app.pipeline.geometry.prepare_points`);
+* organised normals ("smooth", served by compiled kernels): whole-image numpy on the
+  destaggered (H, W) range image, every neighbour by ``np.roll`` (columns wrap) or a
+  zero-padded row shift — no cached index maps, no flat padded layout;
 * the α network: one onnxruntime call on all rows with default session options (no chunks);
 * Velodyne: the projected range image materialised as (H, W) arrays from
   :func:`ring_projection`, then the same plain normals with the per-row vertical gates.
@@ -27,8 +29,10 @@ import pytest
 from app.pipeline import segmenter as segmenter_module
 from app.pipeline.alpha import AlphaModel
 from app.pipeline.geometry import (
+    PreparedPoints,
     _smooth_half_cols,
     beam_directions,
+    prepare_points,
     ranges,
     ring_projection,
     stagger_shifts,
@@ -55,6 +59,19 @@ def plain_beams(xyz: F32, rng: F32) -> F32:
     usable = (rng > 0) & np.isfinite(rng)
     np.divide(xyz, rng[:, None], out=out, where=usable[:, None])
     return out
+
+
+def plain_prepare(
+    xyz: F32, intensity: F32, scale: float, min_range_m: float, max_range_m: float
+) -> PreparedPoints:
+    inten = np.asarray(intensity, np.float32) * np.float32(scale)
+    rng = plain_ranges(xyz)
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(rng) & np.isfinite(inten)
+        valid = finite & (rng >= min_range_m) & (rng <= max_range_m) & (inten >= 0)
+    safe_xyz = np.where(valid[:, None], xyz, np.float32(0.0)).astype(np.float32)
+    beams = plain_beams(safe_xyz, np.where(valid, rng, np.float32(0.0)))
+    return PreparedPoints(rng, inten, finite, valid, beams)
 
 
 def shift(img: np.ndarray, dr: int, dc: int) -> np.ndarray:
@@ -216,8 +233,7 @@ def both_paths(
     plain_seg = Segmenter.from_files(files)
     plain_seg.alpha_model = PlainAlpha(files["alpha.onnx"])
     with monkeypatch.context() as m:
-        m.setattr(segmenter_module, "ranges", plain_ranges)
-        m.setattr(segmenter_module, "beam_directions", plain_beams)
+        m.setattr(segmenter_module, "prepare_points", plain_prepare)
         m.setattr(segmenter_module, "estimate_normals", plain_estimate_normals)
         plain = plain_seg.segment(scan)
     return fast, plain
@@ -231,6 +247,8 @@ def kitti(path: Path) -> Scan:
 def assert_same(fast: Any, plain: Any) -> None:
     f, p = fast.features, plain.features
     np.testing.assert_array_equal(f.rng, p.rng)
+    np.testing.assert_array_equal(f.valid, p.valid)
+    np.testing.assert_array_equal(f.intensity, p.intensity)
     np.testing.assert_array_equal(f.beams, p.beams)
     np.testing.assert_array_equal(f.normal_ok, p.normal_ok)
     np.testing.assert_array_equal(f.normals[f.normal_ok], p.normals[p.normal_ok])
@@ -248,6 +266,28 @@ def test_plain_helpers_match_the_fast_ones() -> None:
     np.testing.assert_array_equal(beam_directions(xyz, r), plain_beams(xyz, r))
     rows = np.ascontiguousarray(np.c_[xyz, np.ones(5000)].astype(np.float32))
     np.testing.assert_array_equal(ranges(rows[:, :3]), r)  # strided view, same bits
+
+
+def test_prepare_points_equals_the_numpy_masks_on_hostile_values() -> None:
+    """Every branch of the compiled pass: in/out of range, NaN/inf coordinates and
+    intensities, negative intensity, the origin, a strided view of decoded rows."""
+    g = np.random.default_rng(3)
+    rows = (g.normal(size=(4000, 4)) * 30).astype(np.float32)
+    rows[::7, :3] = 0.0
+    rows[1::11, 0] = np.nan
+    rows[2::13, 1] = np.inf
+    rows[3::17, 3] = np.nan
+    rows[4::19, 3] = -np.inf
+    rows[5::23, :3] = 1e30
+    rows[:, 3] = np.abs(rows[:, 3])
+    rows[6::29, 3] = -1.0
+    xyz, inten = rows[:, :3], rows[:, 3]
+    for scale, lo, hi in ((1.0, 0.8, 120.0), (65535.0, 0.0, 1e9), (255.0, 5.0, 6.0)):
+        fast = prepare_points(xyz, inten, scale, lo, hi)
+        plain = plain_prepare(xyz, inten, scale, lo, hi)
+        for name in ("rng", "intensity", "finite", "valid", "beams"):
+            np.testing.assert_array_equal(getattr(fast, name), getattr(plain, name), name)
+        assert 0 < fast.valid.sum() < len(xyz)
 
 
 def test_fast_path_equals_plain_path_on_simulated_scans(monkeypatch: pytest.MonkeyPatch) -> None:

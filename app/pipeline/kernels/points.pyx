@@ -1,0 +1,55 @@
+# cython: language_level=3
+"""Per-point preparation of a scan in one pass: range, scaled intensity, validity, beam.
+
+Every float32 operation is the numpy one in the same order (no fused multiply-add), so the
+outputs are the same bits as ``app.pipeline.geometry.ranges`` / ``beam_directions`` and the
+masks the segmenter used to build with numpy (tests compare them).
+"""
+
+from libc.math cimport isfinite, sqrtf
+
+ctypedef unsigned char u8
+ctypedef Py_ssize_t isize
+
+
+def prepare_points(
+    const float[:, :] xyz, const float[:] intensity, float scale, float min_range,
+    float max_range, float[::1] rng, float[::1] inten, u8[::1] finite, u8[::1] valid,
+    float[:, ::1] beams,
+) -> None:
+    """One pass over the points of a scan.
+
+    Args:
+        xyz: (N, 3) float32 metres, any strides (a column view of decoded KITTI rows).
+        intensity: (N,) float32 as received, any stride. scale: factor to the profile's units.
+        min_range, max_range: the profile's usable range, metres (compared in float32).
+        rng: (N,) float32 output, ``sqrt((x² + y²) + z²)``.
+        inten: (N,) float32 output, ``intensity * scale``.
+        finite: (N,) uint8 output, range and scaled intensity finite.
+        valid: (N,) uint8 output, finite, ``min_range <= R <= max_range`` and intensity >= 0.
+        beams: (N, 3) float32 output, ``xyz / R`` for valid points with R > 0, else 0.
+    """
+    cdef isize n = xyz.shape[0], p
+    cdef float x, y, z, r, i
+    cdef bint fin, ok
+    with nogil:
+        for p in range(n):
+            x = xyz[p, 0]
+            y = xyz[p, 1]
+            z = xyz[p, 2]
+            r = sqrtf((x * x + y * y) + z * z)
+            i = intensity[p] * scale
+            rng[p] = r
+            inten[p] = i
+            fin = isfinite(r) and isfinite(i)
+            ok = fin and r >= min_range and r <= max_range and i >= <float>0.0
+            finite[p] = fin
+            valid[p] = ok
+            if ok and r > <float>0.0:
+                beams[p, 0] = x / r
+                beams[p, 1] = y / r
+                beams[p, 2] = z / r
+            else:
+                beams[p, 0] = 0.0
+                beams[p, 1] = 0.0
+                beams[p, 2] = 0.0
