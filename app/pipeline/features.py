@@ -15,10 +15,10 @@ Every feature is defined the same way on organised and unorganised scans; only t
   summed separably (along the beam, then across beams). A neighbour counts only if
   ``|R_nb - R_c| < max_range_jump * R_c`` (the vertical pass gates each row's horizontal sum
   by that row's centre), so a window does not mix a person with the tree behind it. No
-  search: fixed offsets in a padded 1-D image, processed in cache-sized bands. The other
+  search: fixed offsets in a padded 1-D image, summed by compiled kernels. The other
   points of a cell (*secondary* points) take its label after classification, unless their
   range fails the cell's depth gate: then that of the cell beside it whose range is closest
-  (:meth:`ImageNeighbourhood.labels_to_points`).
+  (:meth:`ImageNeighbourhood.rows_to_points`).
 * unorganised scans (Velodyne), by default (``unorganised="projection"``): projected into a
   range image whose rows are the sensor's beams, found from the elevation histogram
   (:func:`beam_rows`), and whose columns are ``target_cols`` azimuth bins; then exactly the
@@ -82,6 +82,7 @@ import open3d as o3d
 
 from app.errors import BadInput, InvalidParameter
 from app.pipeline.geometry import stagger_shifts
+from app.pipeline.kernels import features as kern
 from app.scan import Grid
 
 F32 = npt.NDArray[np.float32]
@@ -215,9 +216,10 @@ class Neighbourhood(Protocol):
 
     ``cells`` (total,) holds the point index of each cell (``n_points`` = empty cell),
     ``inner`` the cells that are not padding (each point is represented at most once there),
-    ``rc`` (total,) each cell's range (0 for an empty cell);
+    ``rc`` (total,) each cell's range (0 for an empty cell); ``row_maps`` gives the cells of the
+    feature rows (inner cells holding a valid point) and the row of every cell;
     ``window_sums`` sums each cell's window (itself included) of (C, total) channels, zero
-    outside the scan; ``labels_to_points`` turns per-cell labels into a label for every valid
+    outside the scan; ``rows_to_points`` turns per-row labels into a label for every valid
     point (0 for the others).
     """
 
@@ -227,14 +229,10 @@ class Neighbourhood(Protocol):
     rc: F32
     window_size: int
 
+    def row_maps(self) -> tuple[Index, Index]: ...
     def window_sums(self, channels: F32, centre_weight: float = 1.0) -> F32: ...
     def fill_padding(self, cells: np.ndarray) -> None: ...
-    def labels_to_points(self, cell_labels: Labels) -> Labels: ...
-
-
-#: Cells per band of the banded window sums (small enough that a band's channels, gates and
-#: products stay in a 512 KiB L2 cache).
-_BAND_CELLS = 8192
+    def rows_to_points(self, row_labels: Labels, row_of_cell: Index) -> Labels: ...
 
 
 class _ImageLayout:
@@ -347,49 +345,54 @@ class ImageNeighbourhood:
             max(params.half_cols, 2), phase,
         )
         lay = self.lay
+        self.n_points = grid.size
+        # Primary point of a cell: its first member with a return (empty cells: N).
+        r_ext = _point_ranges(rng, valid)
+        cells = np.empty(lay.total, dtype=np.intp)
+        rc = np.empty(lay.total, dtype=np.float32)
+        kern.primary_cells(lay.members, r_ext, cells, rc)
+        self._init_windows(params, r_ext, cells, rc)
+
+    def _init_windows(self, params: FeatureParams, r_ext: F32, cells: Index, rc: F32) -> None:
+        """Window parameters and per-scan state shared with :class:`ProjectedNeighbourhood`
+        (r_ext (N + 1,) float32 point ranges, cells (total,) intp primaries, rc their ranges).
+        """
         self.hr, self.hc = params.half_rows, params.half_cols
-        self.n_points = n = grid.size
         self.window_size = params.window_cells
-        # Point ranges, 0 for invalid points and the empty slot N. fmax drops the NaN that
-        # NaN * 0 or inf * 0 gives for invalid points (and is 4x cheaper than a masked copy).
-        r_ext = np.zeros(n + 1, dtype=np.float32)
-        np.multiply(rng, valid, out=r_ext[:n])
-        np.fmax(r_ext, np.float32(0.0), out=r_ext)
         self._r_ext = r_ext
-        # Primary point of a cell: its first member with a return (empty cells: N), chosen
-        # by branch-free arithmetic (masked copies measured ~5x slower).
-        cells = lay.members[0].copy()
-        for k in range(1, lay.stride):
-            empty = r_ext[cells] <= 0
-            cells += (lay.members[k] - cells) * empty
         self.cells = cells
-        self.inner = lay.inner
-        self.rc = r_ext[cells]
+        self.inner = self.lay.inner
+        self.rc = rc
         j = np.float32(params.max_range_jump)
         self._jump = j
-        self.lo = self.rc * (np.float32(1.0) - j)
-        self.hi = self.rc * (np.float32(1.0) + j)
-        self._gates: dict[int, F32] = {}
+        self._lo_f, self._hi_f = np.float32(1.0) - j, np.float32(1.0) + j
+        self._gates: tuple[Index, npt.NDArray[np.uint8]] | None = None
 
-    def _gate(self, off: int, a: int, b: int) -> F32:
-        """float32 (b - a,) gate of neighbour offset ``off`` for the cells [a, b)."""
-        nb = self.rc[a + off : b + off]
-        g = np.greater(nb, self.lo[a:b])
-        g &= np.less(nb, self.hi[a:b])
-        return g.astype(np.float32)
-
-    def _all_gates(self) -> dict[int, F32]:
-        """Gates of every window offset over the cells they are used on (computed once per
-        scan: features and smoothing share them)."""
-        if self._gates:
-            return self._gates
+    def row_maps(self) -> tuple[Index, Index]:
+        """((M,) intp cells holding a valid point, in cell order; (total,) intp the row of
+        every cell: M for none, a wrapped padding cell the row of the inner cell it repeats)."""
         lay = self.lay
-        h0, h1 = lay.pc, lay.total - lay.pc
-        for dc in (*range(1, self.hc + 1), *range(-self.hc, 0)):
-            self._gates[dc] = self._gate(dc, h0, h1)
-        v0, v1 = lay.pr * lay.wp, (lay.pr + lay.h) * lay.wp
-        for dr in (*range(1, self.hr + 1), *range(-self.hr, 0)):
-            self._gates[dr * lay.wp] = self._gate(dr * lay.wp, v0, v1)
+        rows = np.empty(self.inner.size, dtype=np.intp)
+        rid = np.empty(lay.total, dtype=np.intp)
+        m = kern.row_maps(self.inner, self.rc, lay.pad, lay.canon, rows, rid)
+        return rows[:m], rid
+
+    def _all_gates(self) -> tuple[Index, npt.NDArray[np.uint8]]:
+        """(G,) offsets (horizontal ones first, in summation order) and (G, total) uint8 gates
+        over the cells each is used on (computed once per scan: features and smoothing share
+        them)."""
+        if self._gates is None:
+            lay = self.lay
+            hz = (*range(1, self.hc + 1), *range(-self.hc, 0))
+            vt = tuple(dr * lay.wp for dr in (*range(1, self.hr + 1), *range(-self.hr, 0)))
+            h0, h1 = lay.pc, lay.total - lay.pc
+            v0, v1 = lay.pr * lay.wp, (lay.pr + lay.h) * lay.wp
+            offs = np.array((*hz, *vt), dtype=np.intp)
+            start = np.array([h0] * len(hz) + [v0] * len(vt), dtype=np.intp)
+            stop = np.array([h1] * len(hz) + [v1] * len(vt), dtype=np.intp)
+            g = np.empty((offs.size, lay.total), dtype=np.uint8)
+            kern.gates(self.rc, float(self._lo_f), float(self._hi_f), offs, start, stop, g)
+            self._gates = (offs, g)
         return self._gates
 
     def window_sums(self, channels: F32, centre_weight: float = 1.0) -> F32:
@@ -397,31 +400,18 @@ class ImageNeighbourhood:
 
         Every cell first sums the cells of its own row within ±half_cols that pass its
         depth gate, then the row sums of the rows within ±half_rows whose centre cell passes
-        its gate. The centre counts ``centre_weight`` times. Done band by band (cache-sized).
+        its gate. The centre counts ``centre_weight`` times (float32 arithmetic: ``c w``, then
+        ``+ c[dc] g`` for dc = 1..hc, -hc..-1, then the rows likewise).
         """
-        ch = np.asarray(channels, dtype=np.float32)
+        ch = np.ascontiguousarray(channels, dtype=np.float32)
         lay = self.lay
-        gates = self._all_gates()
-        h0, h1 = lay.pc, lay.total - lay.pc
-        hsum = ch * np.float32(centre_weight)
-        tmp = np.empty((ch.shape[0], _BAND_CELLS), dtype=np.float32)
-        for a in range(h0, h1, _BAND_CELLS):
-            b = min(h1, a + _BAND_CELLS)
-            acc, t = hsum[:, a:b], tmp[:, : b - a]
-            for dc in (*range(1, self.hc + 1), *range(-self.hc, 0)):
-                np.multiply(ch[:, a + dc : b + dc], gates[dc][a - h0 : b - h0], out=t)
-                acc += t
-        if self.hr == 0:
-            return hsum
-        out = hsum.copy()
-        v0, v1 = lay.pr * lay.wp, (lay.pr + lay.h) * lay.wp
-        for a in range(v0, v1, _BAND_CELLS):
-            b = min(v1, a + _BAND_CELLS)
-            acc, t = out[:, a:b], tmp[:, : b - a]
-            for dr in (*range(1, self.hr + 1), *range(-self.hr, 0)):
-                off = dr * lay.wp
-                np.multiply(hsum[:, a + off : b + off], gates[off][a - v0 : b - v0], out=t)
-                acc += t
+        offs, g = self._all_gates()
+        out = np.empty_like(ch)
+        hs = out if self.hr == 0 else np.empty_like(ch)
+        kern.window_sums(
+            ch, g, offs, 2 * self.hc, lay.pc, lay.total - lay.pc, lay.pr * lay.wp,
+            (lay.pr + lay.h) * lay.wp, float(np.float32(centre_weight)), hs, out,
+        )
         return out
 
     def fill_padding(self, cells: np.ndarray) -> None:
@@ -429,8 +419,9 @@ class ImageNeighbourhood:
         pad = self.lay.pad
         cells[..., pad] = cells[..., self.lay.canon[pad]]
 
-    def labels_to_points(self, cell_labels: Labels) -> Labels:
-        """(total,) uint32 per-cell labels (inner cells) -> (N,) per-point labels.
+    def rows_to_points(self, row_labels: Labels, row_of_cell: Index) -> Labels:
+        """(M,) uint32 per-row labels -> (N,) per-point labels (``row_of_cell`` (total,) intp
+        from :meth:`row_maps`).
 
         Every member of a cell first takes the cell's label (the primary point's). A
         secondary member whose range fails its cell's depth gate (it lies across a depth edge
@@ -439,28 +430,25 @@ class ImageNeighbourhood:
         return get 0.
         """
         lay = self.lay
-        n = self.n_points
-        lab = np.array(cell_labels, dtype=np.uint32)
-        self.fill_padding(lab)
-        # Every point's cell label (gathered: a contiguous write in point order).
-        out = np.take(lab, lay.cell_of)
-        r = self._r_ext[:n]
-        out *= r > 0
-        if lay.stride == 1:
-            return out
-        d_cell = np.take(self.rc, lay.cell_of)
-        edge = np.abs(r - d_cell) >= self._jump * d_cell
-        edge &= r > 0
-        hits = np.flatnonzero(edge)
-        if hits.size:
-            cell = lay.cell_of[hits]
-            cand = np.stack([cell, cell - 1, cell + 1])  # padding columns hold the wrap
-            rcand = self.rc[cand]
-            d = np.abs(r[hits][None, :] - rcand)
-            d[rcand <= 0] = np.inf  # an empty cell is never the source
-            best = np.take_along_axis(cand, np.argmin(d, axis=0)[None, :], axis=0)[0]
-            out[hits] = lab[best]
+        out = np.empty(self.n_points, dtype=np.uint32)
+        kern.labels_to_points(
+            np.ascontiguousarray(row_labels, dtype=np.uint32), row_of_cell, lay.cell_of,
+            self._r_ext, self.rc, float(self._jump), lay.stride != 1, out,
+        )
         return out
+
+
+def _point_ranges(rng: F32, valid: Bool) -> F32:
+    """(N + 1,) float32 point ranges: ``rng`` (N,) m where ``valid`` (N,) and > 0, else 0
+    (NaN included); 0 in the extra slot N, the empty cell's point."""
+    r_ext = np.empty(valid.shape[0] + 1, dtype=np.float32)
+    kern.point_ranges(np.ascontiguousarray(rng, dtype=np.float32), _u8(valid), r_ext)
+    return r_ext
+
+
+def _u8(mask: Bool) -> npt.NDArray[np.uint8]:
+    """A bool array as contiguous uint8 (the kernels' bool memoryviews)."""
+    return np.ascontiguousarray(mask, dtype=np.bool_).view(np.uint8)
 
 
 #: Azimuth-bin offsets a projected scan is also featurised with for training (see phases).
@@ -542,9 +530,7 @@ class ProjectedNeighbourhood(ImageNeighbourhood):
         if not 0 <= phase < PROJECTION_PHASES:
             raise InvalidParameter(f"phase must be in [0, {PROJECTION_PHASES}), got {phase}")
         n = xyz.shape[0]
-        r_ext = np.zeros(n + 1, dtype=np.float32)
-        np.multiply(rng, valid, out=r_ext[:n])
-        np.fmax(r_ext, np.float32(0.0), out=r_ext)
+        r_ext = _point_ranges(rng, valid)
         use = np.flatnonzero(r_ext[:n] > 0)
         p = xyz[use].astype(np.float32, copy=False)
         r = r_ext[use]
@@ -566,18 +552,8 @@ class ProjectedNeighbourhood(ImageNeighbourhood):
         cells[cell] = use  # the last point of a cell is its primary
         cells[lay.pad] = cells[lay.canon[lay.pad]]
         self.lay = lay  # type: ignore[assignment]
-        self.hr, self.hc = params.half_rows, params.half_cols
         self.n_points = n
-        self.window_size = params.window_cells
-        self._r_ext = r_ext
-        self.cells = cells
-        self.inner = lay.inner
-        self.rc = r_ext[cells]
-        j = np.float32(params.max_range_jump)
-        self._jump = j
-        self.lo = self.rc * (np.float32(1.0) - j)
-        self.hi = self.rc * (np.float32(1.0) + j)
-        self._gates = {}
+        self._init_windows(params, r_ext, cells, r_ext[cells])
 
 
 class PointNeighbourhood:
@@ -633,12 +609,23 @@ class PointNeighbourhood:
             out[i] = np.einsum("nk,nk->n", ch[i][self.nb], w)
         return out
 
+    def row_maps(self) -> tuple[Index, Index]:
+        """((M,) intp the cells (points) holding a valid point; (N + 1,) intp the row of every
+        cell, M for none)."""
+        rows = self.inner[self.rc[self.inner] > 0]
+        rid = np.full(self.cells.shape[0], rows.size, dtype=np.intp)
+        rid[rows] = np.arange(rows.size, dtype=np.intp)
+        return rows, rid
+
     def fill_padding(self, cells: np.ndarray) -> None:
         """Nothing to do: point cells have no padding."""
 
-    def labels_to_points(self, cell_labels: Labels) -> Labels:
-        """(N + 1,) per-cell labels -> (N,): every cell is its point (0 where invalid)."""
-        out = np.asarray(cell_labels[: self.n_points], dtype=np.uint32).copy()
+    def rows_to_points(self, row_labels: Labels, row_of_cell: Index) -> Labels:
+        """(M,) per-row labels -> (N,): every cell is its point (0 where invalid);
+        ``row_of_cell`` (N + 1,) from :meth:`row_maps`."""
+        ext = np.zeros(row_labels.shape[0] + 1, dtype=np.uint32)
+        ext[:-1] = row_labels
+        out = np.take(ext, row_of_cell[: self.n_points])
         out *= self.rc[: self.n_points] > 0
         return out
 
@@ -730,7 +717,8 @@ class PointFeatures:
     rows: (M,) intp, the cell of each row (an index into ``neighbourhood.cells``).
     names: the F feature names. neighbourhood: the windows the features were computed on
     (reused by the smoothing). valid: (N,) bool, the points that get a label.
-    row_of_cell: (total,) intp, the row of every cell (M for a cell without a row).
+    row_of_cell: (total,) intp, the row of every cell (M for a cell without a row; a wrapped
+    padding cell of an image holds the row of the inner cell it repeats).
     timing_ms: per-stage wall time in milliseconds.
     """
 
@@ -743,13 +731,10 @@ class PointFeatures:
     timing_ms: dict[str, float] = field(default_factory=dict)
 
     def to_cells(self, per_row: F32) -> F32:
-        """(C, M) per-row values -> (C, total) cells (0 in cells without a row; the wrapped
-        padding of an image filled in)."""
-        c = per_row.shape[0]
-        ext = np.zeros((c, self.rows.size + 1), dtype=np.float32)
-        ext[:, : self.rows.size] = per_row
-        cells = np.take(ext, self.row_of_cell, axis=1)
-        self.neighbourhood.fill_padding(cells)
+        """(C, M) float32 per-row values (any strides) -> (C, total) cells (0 in cells without
+        a row; the wrapped padding of an image filled in)."""
+        cells = np.empty((per_row.shape[0], self.row_of_cell.shape[0]), dtype=np.float32)
+        kern.to_cells(np.asarray(per_row, dtype=np.float32), self.row_of_cell, cells)
         return cells
 
     @property
@@ -760,9 +745,7 @@ class PointFeatures:
     def labels_from_rows(self, row_labels: Labels) -> Labels:
         """(M,) per-row labels -> (N,) per-point labels (every valid point labelled, the
         secondary points of an image from their source cells; 0 where not valid)."""
-        ext = np.zeros(self.rows.size + 1, dtype=np.uint32)
-        ext[: self.rows.size] = row_labels
-        return self.neighbourhood.labels_to_points(np.take(ext, self.row_of_cell))
+        return self.neighbourhood.rows_to_points(row_labels, self.row_of_cell)
 
 
 class _Physics(Protocol):
@@ -776,47 +759,22 @@ class _Physics(Protocol):
     normal_ok: Bool
 
 
-def _grid_xy(x: F32, y: F32, cell: float, extent: float) -> tuple[Index, Index, int]:
-    """Column and row (M,) of points (M,) x, y (m) in a dense grid of ``cell`` m over
-    [-extent, extent)² (clamped to the border), and cells per side."""
-    side = math.ceil(2 * extent / cell)
-    inv = np.float32(1.0 / cell)
-    ix = ((x + np.float32(extent)) * inv).astype(np.intp)
-    iy = ((y + np.float32(extent)) * inv).astype(np.intp)
-    np.clip(ix, 0, side - 1, out=ix)
-    np.clip(iy, 0, side - 1, out=iy)
-    return ix, iy, side
-
-
-def _cell_extremes(
-    ix: Index, iy: Index, side: int, z: F32
-) -> tuple[Index, F32, F32]:
-    """(grid cell per point, lowest z per grid cell, highest z per grid cell) of points with
-    grid coordinates ``ix``, ``iy`` (M,) and heights ``z`` (M,) m; empty cells: +inf / -inf."""
-    k = ix * side
-    k += iy
-    lo = np.full(side * side, np.inf, dtype=np.float32)
-    hi = np.full(side * side, -np.inf, dtype=np.float32)
-    np.minimum.at(lo, k, z)
-    np.maximum.at(hi, k, z)
-    return k, lo, hi
-
-
-def _min3x3(grid: F32, side: int) -> F32:
-    """3 x 3 minimum filter of a (side * side,) grid (inf beyond the border)."""
-    p = np.full((side + 2, side + 2), np.inf, dtype=np.float32)
-    p[1:-1, 1:-1] = grid.reshape(side, side)
-    rows = np.minimum(np.minimum(p[:-2], p[1:-1]), p[2:])
-    return np.minimum(np.minimum(rows[:, :-2], rows[:, 1:-1]), rows[:, 2:]).ravel()
+@functools.lru_cache(maxsize=8)
+def _ground_ring(side: int, cell: float, extent: float) -> Index:
+    """Coarse grid cells (flat, ``side`` per axis of ``cell`` m over [-extent, extent)²) whose
+    centres lie 3-20 m from the sensor."""
+    centres = (np.arange(side, dtype=np.float32) + 0.5) * np.float32(cell) - np.float32(extent)
+    d2 = centres[:, None] ** 2 + centres[None, :] ** 2
+    ring = np.flatnonzero((d2 >= 9.0) & (d2 <= 400.0))
+    ring.setflags(write=False)
+    return ring
 
 
 def _sensor_ground(lo_c: F32, side: int, cell: float, extent: float) -> float:
     """Ground level under the sensor (m): the median lowest z of the coarse grid cells whose
-    centres lie 3-20 m from the sensor (0 when none holds a point)."""
-    centres = (np.arange(side, dtype=np.float32) + 0.5) * np.float32(cell) - np.float32(extent)
-    d2 = centres[:, None] ** 2 + centres[None, :] ** 2
-    ring = ((d2 >= 9.0) & (d2 <= 400.0)).ravel()
-    vals = lo_c[ring]
+    centres lie 3-20 m from the sensor (0 when none holds a point). lo_c: (side²,) float32
+    lowest z per coarse cell (m, +inf when empty)."""
+    vals = lo_c[_ground_ring(side, cell, extent)]
     vals = vals[np.isfinite(vals)]
     return float(np.median(vals)) if vals.size else 0.0
 
@@ -897,87 +855,59 @@ def compute_features(
     with np.errstate(invalid="ignore"):
         valid = physics.valid & np.isfinite(physics.intensity)
     nbh = make_neighbourhood(x, physics.rng, valid, grid, params, stagger, phase)
-    inner = nbh.inner
-    rows = inner[nbh.rc[inner] > 0]
+    rows, rid = nbh.row_maps()
     pts = nbh.cells[rows]
     m = rows.size
-    # Row index of every cell (m = the zero slot of an empty cell), to lay rows out as cells.
-    rid = np.full(nbh.cells.shape[0], m, dtype=np.intp)
-    rid[rows] = np.arange(m, dtype=np.intp)
     lap("neighbourhood")
 
-    def take(a: np.ndarray) -> F32:
-        return np.take(a, pts).astype(np.float32, copy=False)
+    col = {nm: i for i, nm in enumerate(names)}
 
-    px, py, z = take(x[:, 0]), take(x[:, 1]), take(x[:, 2])
-    r = take(physics.rng)
-    inten = take(physics.intensity)
-    nrm = physics.normals
-    nx, ny, nz = take(nrm[:, 0]), take(nrm[:, 1]), take(nrm[:, 2])
-    bm = physics.beams
-    nok = np.take(physics.normal_ok, pts).astype(np.float32)
+    def cols(*wanted: str) -> Index:
+        return np.array([col.get(nm, -1) for nm in wanted], dtype=np.intp)
+
+    f32 = np.float32
+    # Feature-major while computing (every kernel writes contiguous rows), transposed once.
+    fm = np.empty((len(names), m), dtype=np.float32)
+    # x, y, z, R, 1 + I R², the cosine log_rho divides by, normal ok (see point_block).
+    prim = np.empty((7, m), dtype=np.float32)
+    nrm = np.asarray(physics.normals, dtype=np.float32)
+    kern.point_block(
+        pts, np.asarray(x, dtype=np.float32),
+        np.ascontiguousarray(physics.rng, dtype=np.float32),
+        np.ascontiguousarray(physics.intensity, dtype=np.float32), nrm,
+        np.asarray(physics.beams, dtype=np.float32), _u8(physics.normal_ok),
+        float(f32(params.near_range_m)), float(f32(math.cos(math.radians(params.alpha_max_deg)))),
+        prim, fm, cols("cos_incidence", "rho_defined", "normal_z", "normal_ok", "sqrt_range"),
+    )
+    px, py, z, r, nok = prim[0], prim[1], prim[2], prim[3], prim[6]
     lap("gather")
 
-    fm = np.empty((len(names), m), dtype=np.float32)  # feature-major, transposed at the end
-    cols = {nm: fm[i] for i, nm in enumerate(names)}
-    zero, one = np.float32(0.0), np.float32(1.0)
-
-    def out(name: str) -> F32:
-        return cols[name] if name in cols else np.empty(m, dtype=np.float32)
-
-    irr = np.maximum(inten, zero)
-    irr *= r
-    irr *= r
-    irr += one
-    log_irr = np.log(irr, out=out("log_irr"))
-    cos_a = out("cos_incidence")
-    np.multiply(nx, take(bm[:, 0]), out=cos_a)
-    cos_a += ny * take(bm[:, 1])
-    cos_a += nz * take(bm[:, 2])
-    np.abs(cos_a, out=cos_a)
-    np.minimum(cos_a, one, out=cos_a)
-    cos_a *= nok
-    if want & {"log_rho", "rho_defined"}:
-        rho_ok = out("rho_defined")
-        np.greater(r, np.float32(params.near_range_m), out=rho_ok)
-        rho_ok *= nok
-        # ln ρ̂ = ln(I R²) - ln cos α; where undefined, cos is replaced by 1 (ln 1 = 0).
-        c = np.maximum(cos_a, np.float32(math.cos(math.radians(params.alpha_max_deg))))
-        c -= one
-        c *= rho_ok
-        c += one
-        np.log(c, out=c)
-        np.subtract(log_irr, c, out=out("log_rho"))
-    if "normal_z" in cols:
-        np.abs(nz, out=cols["normal_z"])
-        cols["normal_z"] *= nok
-    if "normal_ok" in cols:
-        cols["normal_ok"][...] = nok
-    if "sqrt_range" in cols:
-        np.sqrt(r, out=cols["sqrt_range"])
+    # The logarithms stay in numpy (its SIMD log may differ from libm's by an ulp).
+    log_irr = np.log(prim[4], out=fm[col["log_irr"]] if "log_irr" in col else prim[4])
+    if "log_rho" in col:
+        np.subtract(log_irr, np.log(prim[5], out=prim[5]), out=fm[col["log_rho"]])
     lap("pointwise")
 
     if want & set(_GROUND):
         e = params.ground_extent_m
-        ix, iy, side_f = _grid_xy(px, py, params.fine_cell_m, e)
-        kf, lo_f, hi_f = _cell_extremes(ix, iy, side_f, z)
-        ratio = params.coarse_cell_m / params.fine_cell_m
+        side_f = math.ceil(2 * e / params.fine_cell_m)
         side = math.ceil(2 * e / params.coarse_cell_m)
-        if ratio == int(ratio) and side_f == side * int(ratio):
-            # Coarse cells are blocks of fine cells: integer division, no second float pass.
-            ix //= int(ratio)
-            iy //= int(ratio)
-        else:
-            ix, iy, side = _grid_xy(px, py, params.coarse_cell_m, e)
-        kc, lo_c, hi_c = _cell_extremes(ix, iy, side, z)
-        for name, v in (("height_fine", z - lo_f[kf]), ("below_top_fine", hi_f[kf] - z),
-                        ("height_coarse", z - _min3x3(lo_c, side)[kc]),
-                        ("below_top_coarse", hi_c[kc] - z)):
-            if name in cols:
-                np.sqrt(np.maximum(v, zero, out=v), out=cols[name])
-        if "height_above_sensor_ground" in cols:
-            g0 = np.float32(_sensor_ground(lo_c, side, params.coarse_cell_m, e))
-            np.subtract(z, g0, out=cols["height_above_sensor_ground"])
+        ratio = params.coarse_cell_m / params.fine_cell_m
+        # Coarse cells that are blocks of fine cells come from the fine ones (no float pass).
+        block = int(ratio) if ratio == int(ratio) and side_f == side * int(ratio) else 0
+        lo_f = np.empty(side_f * side_f, dtype=np.float32)
+        hi_f = np.empty_like(lo_f)
+        lo_c = np.empty(side * side, dtype=np.float32)
+        hi_c, min3 = np.empty_like(lo_c), np.empty_like(lo_c)
+        kern.ground_block(
+            px, py, z, float(f32(e)), float(f32(1.0 / params.fine_cell_m)), side_f,
+            float(f32(1.0 / params.coarse_cell_m)), side, block, lo_f, hi_f, lo_c, hi_c, min3,
+            np.empty(side_f, dtype=np.intp), fm,
+            cols("height_fine", "height_coarse", "below_top_fine", "below_top_coarse"),
+        )
+        if "height_above_sensor_ground" in col:
+            g0 = f32(_sensor_ground(lo_c, side, params.coarse_cell_m, e))
+            np.subtract(z, g0, out=fm[col["height_above_sensor_ground"]])
         lap("ground")
 
     if any(nm.startswith("win_") or nm in _SHAPE for nm in names):
@@ -985,54 +915,53 @@ def compute_features(
         if "win_range_std" in want:
             chans += [r, r * r]
         if "win_normal_coherence" in want:
-            chans += [nx * nok, ny * nok, nz * nok, nok]
+            nxyz = [np.take(nrm[:, i], pts) * nok for i in range(3)]
+            chans += [*nxyz, nok]
         if want & set(_SHAPE):
             chans += [px, py, px * px, px * py, px * z, py * py, py * z]
-        ext = np.zeros((len(chans), m + 1), dtype=np.float32)
-        for i, ch in enumerate(chans):
-            ext[i, :m] = ch
-        cells = np.take(ext, rid, axis=1)
-        nbh.fill_padding(cells)
+        cells = np.empty((len(chans), rid.shape[0]), dtype=np.float32)
+        kern.to_cells(np.stack(chans), rid, cells)
         lap("window_cells")
-        s = np.take(nbh.window_sums(cells), rows, axis=1)
+        sums = nbh.window_sums(cells)
         lap("window")
-        cnt = s[0]
-        inv = one / np.maximum(cnt, one)
-        mean_i = s[1] * inv
-        if "win_intensity_mean" in cols:
-            cols["win_intensity_mean"][...] = mean_i
-        if "win_intensity_std" in cols:
-            v = s[2] * inv - mean_i * mean_i
-            np.sqrt(np.maximum(v, zero, out=v), out=cols["win_intensity_std"])
-        if "win_z_std" in cols:
-            mz = s[3] * inv
-            v = s[4] * inv - mz * mz
-            np.sqrt(np.maximum(v, zero, out=v), out=v)
-            v *= np.float32(100.0)
-            np.sqrt(v, out=cols["win_z_std"])
-        if "win_fill" in cols:
-            np.multiply(cnt, np.float32(1.0 / nbh.window_size), out=cols["win_fill"])
-        k = 5
-        if "win_range_std" in want:
-            mr = s[k] * inv
-            sr = np.sqrt(np.maximum(s[k + 1] * inv - mr * mr, zero))
-            cols["win_range_std"][...] = np.sqrt(100 * sr / np.maximum(r, np.float32(1e-3)))
-            k += 2
-        if "win_normal_coherence" in want:
-            nn = np.maximum(s[k + 3], one)
-            cols["win_normal_coherence"][...] = np.sqrt(
-                s[k] * s[k] + s[k + 1] * s[k + 1] + s[k + 2] * s[k + 2]
-            ) / nn
-            k += 4
-        if want & set(_SHAPE):
-            mom = np.stack([s[k], s[k + 1], s[3], s[k + 2], s[k + 3], s[k + 4], s[k + 5],
-                            s[k + 6], s[4]])
-            lin, pla, sca = _eigen_shape(mom, inv, cnt >= 3)
-            for name, v in (("linearity", lin), ("planarity", pla), ("scattering", sca)):
-                if name in cols:
-                    cols[name][...] = v
+        inv = np.empty(m, dtype=np.float32)
+        kern.window_stats(
+            sums, rows, float(f32(1.0 / nbh.window_size)), inv, fm,
+            cols("win_intensity_mean", "win_intensity_std", "win_z_std", "win_fill"),
+        )
+        if len(chans) > 5:  # features off by default: numpy on the rows
+            s = np.take(sums, rows, axis=1)
+            _extra_window_features(s, inv, r, want, col, fm)
         lap("window_stats")
 
-    matrix = np.ascontiguousarray(fm.T)
+    mat = np.empty((m, len(names)), dtype=np.float32)
+    kern.transpose(fm, mat)
     lap("assemble")
-    return PointFeatures(matrix, rows, names, nbh, valid, rid, timing)
+    return PointFeatures(mat, rows, names, nbh, valid, rid, timing)
+
+
+def _extra_window_features(
+    s: F32, inv: F32, r: F32, want: set[str], col: dict[str, int], fm: F32
+) -> None:
+    """win_range_std, win_normal_coherence and the shape features into their rows of ``fm``
+    (F, M), from (C, M) float32 window sums of the rows (channels in compute_features'
+    order), inv (M,) 1 / max(count, 1) and r (M,) ranges in m."""
+    zero, one = np.float32(0.0), np.float32(1.0)
+    k = 5
+    if "win_range_std" in want:
+        mr = s[k] * inv
+        sr = np.sqrt(np.maximum(s[k + 1] * inv - mr * mr, zero))
+        fm[col["win_range_std"]] = np.sqrt(100 * sr / np.maximum(r, np.float32(1e-3)))
+        k += 2
+    if "win_normal_coherence" in want:
+        nn = np.maximum(s[k + 3], one)
+        fm[col["win_normal_coherence"]] = np.sqrt(
+            s[k] * s[k] + s[k + 1] * s[k + 1] + s[k + 2] * s[k + 2]
+        ) / nn
+        k += 4
+    if want & set(_SHAPE):
+        mom = np.stack([s[k], s[k + 1], s[3], s[k + 2], s[k + 3], s[k + 4], s[k + 5],
+                        s[k + 6], s[4]])
+        for name, v in zip(_SHAPE, _eigen_shape(mom, inv, s[0] >= 3), strict=True):
+            if name in col:
+                fm[col[name]] = v

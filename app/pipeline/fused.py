@@ -40,6 +40,7 @@ from app.pipeline.features import (
     check_feature_names,
     compute_features,
 )
+from app.pipeline.kernels import features as kern
 from app.scan import Grid
 
 F32 = npt.NDArray[np.float32]
@@ -205,31 +206,27 @@ def smooth_labels(
         (N,) uint32 labels: every valid point gets one of ``class_ids``; others 0.
     """
     nbh = feats.neighbourhood
-    ids = np.asarray(class_ids, dtype=np.uint32)
+    per_row = np.asarray(scores, dtype=np.float32).T
     if smoothing.passes == 0:
-        best = _argmax_rows(scores.T)
-    else:
-        cells = feats.to_cells(scores.T)
-        for i in range(smoothing.passes):
-            if i:
-                nbh.fill_padding(cells)
-            cells = nbh.window_sums(cells, centre_weight=smoothing.centre_weight)
-        best = _argmax_rows(np.take(cells, feats.rows, axis=1))
-    return feats.labels_from_rows(ids[best])
+        return feats.labels_from_rows(best_class(per_row, class_ids))
+    cells = feats.to_cells(per_row)
+    for i in range(smoothing.passes):
+        if i:
+            nbh.fill_padding(cells)
+        cells = nbh.window_sums(cells, centre_weight=smoothing.centre_weight)
+    row_labels = np.empty(feats.rows.size, dtype=np.uint32)
+    kern.argmax_labels(cells, feats.rows, np.asarray(class_ids, dtype=np.uint32), row_labels)
+    return feats.labels_from_rows(row_labels)
 
 
-def _argmax_rows(scores: F32) -> npt.NDArray[np.intp]:
-    """Index of the largest of the K rows of (K, M) scores, per column (first on ties).
-
-    K - 1 comparisons in branch-free arithmetic: ~10x faster than ``np.argmax(axis=0)``
-    on (5, 40000) float32."""
-    best = np.zeros(scores.shape[1], dtype=np.intp)
-    top = scores[0].copy()
-    for k in range(1, scores.shape[0]):
-        better = scores[k] > top
-        np.maximum(top, scores[k], out=top)
-        best += (k - best) * better
-    return best
+def best_class(scores: F32, class_ids: tuple[int, ...]) -> Labels:
+    """(M,) uint32 id of the largest of the K rows of (K, M) float32 scores, per column (the
+    first on ties, like ``np.argmax(axis=0)``)."""
+    s = np.asarray(scores, dtype=np.float32)
+    out = np.empty(s.shape[1], dtype=np.uint32)
+    kern.argmax_labels(s, np.arange(s.shape[1], dtype=np.intp),
+                       np.asarray(class_ids, dtype=np.uint32), out)
+    return out
 
 
 class _Physics(Protocol):

@@ -1,6 +1,7 @@
 """Per-scan geometry: ranges, beam vectors, surface normals and the angle of incidence.
 
-Everything is vectorised numpy (plus open3d's KD-tree for clouds without beams) on float32.
+Vectorised numpy and compiled per-cell loops (:mod:`app.pipeline.kernels`) on float32, plus
+open3d's KD-tree for clouds without beams.
 Normals are always oriented towards the sensor (``n · l <= 0`` with ``l = p / R`` the unit beam
 vector), so ``cos α = |n · l| = -n · l``.
 
@@ -30,12 +31,13 @@ Median angular error against the simulator's truth (default scene, 64 x 2048, ra
 σ 1.5 cm / 3 cm; staggered beams in brackets): cross 4.1° / 8.2°, pca 1.2° (1.2°) / 2.5°,
 smooth 0.56° (0.70°) / 1.1° (1.2°). On the real RELLIS scan, flat concrete (label 23)
 normals are this far from vertical (median): smooth 1.9°, pca 2.1°, cross 2.5°, open3d
-(radius 0.5 m, 16 neighbours) 9.3°. Time on the 131,072-point RELLIS scan, one core of a
-2-core machine shared with other jobs (load ~2.5; best of 30): smooth 9.2-9.5 ms including
-the 0.75 ms destagger estimate, cross ~7.5 ms, pca ~23 ms (memory-bound numpy: 14 window
-offsets x 9 moment channels), open3d ~140 ms on 2 threads (~235 ms on one). The work is done
-band by band (cache-resident temporaries) in reused scratch arrays; numpy passes over the
-image (~150 of them) dominate.
+(radius 0.5 m, 16 neighbours) 9.3°. Time on the 131,072-point RELLIS scan, one core (median
+of 50): smooth 4.3 ms plus the 0.77 ms destagger estimate — compiled kernels
+(:mod:`app.pipeline.kernels.normals`: gather 0.2, range smoothing 1.1, moved points 0.3,
+tangents and the gather back to scan order 1.9), against 9.2-9.5 ms for the former ~150
+band-wise numpy passes, the same bits (tests/pipeline/test_fast_paths.py keeps that numpy
+form as its reference); pca ~23 ms (numpy, memory-bound: 14 window offsets x 9 moment
+channels), open3d ~140 ms on 2 threads (~235 ms on one).
 
 Known blending: at a crease (two surfaces meeting with continuous range, e.g. a wall base on
 the ground) no depth gate can separate them; "smooth" blends within ±2 rows / ±4 columns of

@@ -22,7 +22,7 @@ from app.pipeline.fused import (
     FusedClassifier,
     FusedModel,
     SmoothingParams,
-    _argmax_rows,
+    best_class,
     smooth_labels,
 )
 from app.pipeline.segmenter import (
@@ -107,10 +107,13 @@ def test_broken_models_are_refused(model: FusedMLPClassifier) -> None:
         loaded.predict_proba(np.zeros((3, 2), dtype=np.float32))
 
 
-def test_argmax_rows_matches_numpy() -> None:
+def test_best_class_matches_numpy_argmax() -> None:
     scores = np.random.default_rng(0).random((6, 1000)).astype(np.float32)
     scores[:, :10] = 0.5  # ties: the first row wins, like np.argmax
-    np.testing.assert_array_equal(_argmax_rows(scores), np.argmax(scores, axis=0))
+    ids = (5, 0, 9, 3, 2, 8)
+    np.testing.assert_array_equal(
+        best_class(scores, ids), np.asarray(ids, dtype=np.uint32)[np.argmax(scores, axis=0)]
+    )
 
 
 def test_smoothing_is_a_vote_of_log_probabilities(

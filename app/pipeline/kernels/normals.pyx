@@ -58,36 +58,44 @@ def smooth_ranges(
         start, length, wp: the inner range and the padded row length (cells).
         half_cols: horizontal half-width (columns).
         rh: (total,) float32 scratch (horizontal means; padding set to 0 here).
-        rs: (length,) float32 output, smoothed over measured range (0 where R_c = 0).
+        rs: (length,) float32 output, smoothed over measured range (0 where R_c = 0); also
+            the pair counts' scratch of the horizontal pass.
         direct: (4, length) uint8 output, the gates of (0, 1), (0, -1), (1, 0), (-1, 0).
     """
     cdef isize q, k, d, row, total = rp.shape[0]
-    cdef float rc, lo, hi, a, b, m, acc, cnt, lo_u, hi_u, lo_d, hi_d, den
+    cdef float rc, lo, hi, a, b, m, acc, lo_u, hi_u, lo_d, hi_d, den
     cdef bint ga, gb
     with nogil:
         for k in range(start):
             rh[k] = 0.0
         for k in range(start + length, total):
             rh[k] = 0.0
+        # Offsets outside, cells inside (rh accumulates the sums, rs counts the pairs): the
+        # same additions in the same order per cell, measured 1.1 against 2.1 ms cells-outside.
         for q in range(length):
             k = start + q
             rc = rp[k]
             lo = rc * lo_f
             hi = rc * hi_f
-            acc = rc
-            cnt = 0.0
-            ga = _gate(rp[k + 1], lo, hi)
-            gb = _gate(rp[k - 1], lo, hi)
-            direct[0, q] = ga
-            direct[1, q] = gb
-            for d in range(1, half_cols + 1):
+            direct[0, q] = _gate(rp[k + 1], lo, hi)
+            direct[1, q] = _gate(rp[k - 1], lo, hi)
+            rh[k] = rc
+            rs[q] = 0.0
+        for d in range(1, half_cols + 1):
+            for q in range(length):
+                k = start + q
+                rc = rp[k]
+                lo = rc * lo_f
+                hi = rc * hi_f
                 a = rp[k + d]
                 b = rp[k - d]
-                # Branch-free: adding (a + b) * 0 leaves acc unchanged (finite ranges).
+                # Branch-free: adding (a + b) * 0 leaves the sum unchanged (finite ranges).
                 m = <float>(_gate(a, lo, hi) & _gate(b, lo, hi))
-                acc = acc + (a + b) * m
-                cnt = cnt + m
-            rh[k] = acc / (cnt * <float>2.0 + <float>1.0)
+                rh[k] = rh[k] + (a + b) * m
+                rs[q] = rs[q] + m
+        for q in range(length):
+            k = start + q
+            rh[k] = rh[k] / (rs[q] * <float>2.0 + <float>1.0)
         # Rows, then columns: no integer division per cell.
         for row in range(length // wp):
             for q in range(row * wp, (row + 1) * wp):
