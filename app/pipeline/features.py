@@ -70,7 +70,6 @@ from __future__ import annotations
 
 import functools
 import math
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -81,7 +80,7 @@ import numpy.typing as npt
 import open3d as o3d
 
 from app.errors import BadInput, InvalidParameter
-from app.pipeline.geometry import stagger_shifts
+from app.pipeline.geometry import StaggerCache
 from app.pipeline.kernels import features as kern
 from app.scan import Grid
 
@@ -628,61 +627,6 @@ class PointNeighbourhood:
         out = np.take(ext, row_of_cell[: self.n_points])
         out *= self.rc[: self.n_points] > 0
         return out
-
-
-class StaggerCache:
-    """Destagger shifts per grid, measured once and re-checked cheaply on every scan.
-
-    A sensor's stagger is fixed by its beam azimuth offsets. Measuring it
-    (:func:`app.pipeline.geometry.stagger_shifts`) costs milliseconds; checking that the
-    cached shifts still align the beams costs about 0.2 ms: over 16 sampled columns, the
-    azimuths of the rows after destaggering must stay close to their column's mean azimuth
-    (median deviation below 0.5 columns, 95th percentile below 1.5).
-    """
-
-    def __init__(self) -> None:
-        self._shifts: dict[Grid, npt.NDArray[np.int64]] = {}
-        self._lock = threading.Lock()
-
-    def get(self, grid: Grid, xyz: F32, valid: Bool) -> npt.NDArray[np.int64]:
-        """(H,) int64 shifts for this scan (``xyz`` (N, 3) f32 m, ``valid`` (N,) bool)."""
-        cached = self._shifts.get(grid)
-        if cached is not None and _shifts_fit(grid, xyz, valid, cached):
-            return cached
-        shifts = stagger_shifts(grid.to_image(xyz), grid.to_image(valid))
-        with self._lock:
-            self._shifts[grid] = shifts
-        return shifts
-
-
-@functools.lru_cache(maxsize=16)
-def _check_index(grid: Grid, shifts: tuple[int, ...]) -> Index:
-    """(H, S) flat point indices of 16 sampled destaggered columns (all rows)."""
-    h, w = grid.rows, grid.cols
-    img_cols = (np.arange(0, w, max(1, w // 16))[None, :] + np.asarray(shifts)[:, None]) % w
-    rows = np.arange(h)[:, None]
-    flat = img_cols * h + rows if grid.order == "column-major" else rows * w + img_cols
-    out = np.ascontiguousarray(flat, dtype=np.intp)
-    out.setflags(write=False)
-    return out
-
-
-def _shifts_fit(grid: Grid, xyz: F32, valid: Bool, shifts: npt.NDArray[np.int64]) -> bool:
-    """Do ``shifts`` still put each sampled column's beams at one azimuth? (see StaggerCache)"""
-    flat = _check_index(grid, tuple(int(v) for v in shifts))
-    px = np.take(xyz[:, 0], flat)
-    py = np.take(xyz[:, 1], flat)
-    ok = np.take(valid, flat) & ((px != 0) | (py != 0))
-    n_ok = np.count_nonzero(ok)
-    if n_ok < 16:
-        return True  # nothing to check against (an almost empty scan): keep the cache
-    az = np.arctan2(py, px)
-    # Reference azimuth per column: the circular mean of its beams.
-    ref = np.arctan2(np.sum(np.sin(az) * ok, axis=0), np.sum(np.cos(az) * ok, axis=0))
-    dev = np.abs(np.mod(az - ref + np.pi, 2 * np.pi) - np.pi)[ok] * (grid.cols / (2 * np.pi))
-    # median below 0.5 columns and 95th percentile below 1.5 (counted, no sort)
-    return bool(np.count_nonzero(dev < 0.5) >= 0.5 * n_ok
-                and np.count_nonzero(dev < 1.5) >= 0.95 * n_ok)
 
 
 def make_neighbourhood(

@@ -73,6 +73,7 @@ from app.scan import Grid, Scan
 
 F32 = npt.NDArray[np.float32]
 Bool = npt.NDArray[np.bool_]
+Index = npt.NDArray[np.intp]
 OrganisedMethod = Literal["smooth", "pca", "cross"]
 
 
@@ -315,6 +316,61 @@ def stagger_shifts(xyz_img: F32, valid: Bool) -> npt.NDArray[np.int64]:
     if np.abs(shifts).max() > w // 4:
         return np.zeros(h, dtype=np.int64)
     return shifts
+
+
+class StaggerCache:
+    """Destagger shifts per grid, measured once and re-checked cheaply on every scan.
+
+    A sensor's stagger is fixed by its beam azimuth offsets. Measuring it
+    (:func:`stagger_shifts`) costs milliseconds; checking that the
+    cached shifts still align the beams costs about 0.2 ms: over 16 sampled columns, the
+    azimuths of the rows after destaggering must stay close to their column's mean azimuth
+    (median deviation below 0.5 columns, 95th percentile below 1.5).
+    """
+
+    def __init__(self) -> None:
+        self._shifts: dict[Grid, npt.NDArray[np.int64]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, grid: Grid, xyz: F32, valid: Bool) -> npt.NDArray[np.int64]:
+        """(H,) int64 shifts for this scan (``xyz`` (N, 3) f32 m, ``valid`` (N,) bool)."""
+        cached = self._shifts.get(grid)
+        if cached is not None and _shifts_fit(grid, xyz, valid, cached):
+            return cached
+        shifts = stagger_shifts(grid.to_image(xyz), grid.to_image(valid))
+        with self._lock:
+            self._shifts[grid] = shifts
+        return shifts
+
+
+@functools.lru_cache(maxsize=16)
+def _check_index(grid: Grid, shifts: tuple[int, ...]) -> Index:
+    """(H, S) flat point indices of 16 sampled destaggered columns (all rows)."""
+    h, w = grid.rows, grid.cols
+    img_cols = (np.arange(0, w, max(1, w // 16))[None, :] + np.asarray(shifts)[:, None]) % w
+    rows = np.arange(h)[:, None]
+    flat = img_cols * h + rows if grid.order == "column-major" else rows * w + img_cols
+    out = np.ascontiguousarray(flat, dtype=np.intp)
+    out.setflags(write=False)
+    return out
+
+
+def _shifts_fit(grid: Grid, xyz: F32, valid: Bool, shifts: npt.NDArray[np.int64]) -> bool:
+    """Do ``shifts`` still put each sampled column's beams at one azimuth? (see StaggerCache)"""
+    flat = _check_index(grid, tuple(int(v) for v in shifts))
+    px = np.take(xyz[:, 0], flat)
+    py = np.take(xyz[:, 1], flat)
+    ok = np.take(valid, flat) & ((px != 0) | (py != 0))
+    n_ok = np.count_nonzero(ok)
+    if n_ok < 16:
+        return True  # nothing to check against (an almost empty scan): keep the cache
+    az = np.arctan2(py, px)
+    # Reference azimuth per column: the circular mean of its beams.
+    ref = np.arctan2(np.sum(np.sin(az) * ok, axis=0), np.sum(np.cos(az) * ok, axis=0))
+    dev = np.abs(np.mod(az - ref + np.pi, 2 * np.pi) - np.pi)[ok] * (grid.cols / (2 * np.pi))
+    # median below 0.5 columns and 95th percentile below 1.5 (counted, no sort)
+    return bool(np.count_nonzero(dev < 0.5) >= 0.5 * n_ok
+                and np.count_nonzero(dev < 1.5) >= 0.95 * n_ok)
 
 
 @functools.lru_cache(maxsize=16)
@@ -1194,7 +1250,8 @@ def unorganised_normals(
 
 
 def estimate_normals(
-    scan: Scan, rng: F32, valid: Bool, params: NormalParams
+    scan: Scan, rng: F32, valid: Bool, params: NormalParams,
+    stagger: StaggerCache | None = None,
 ) -> tuple[F32, Bool]:
     """Normals of a scan in its own point order.
 
@@ -1219,13 +1276,16 @@ def estimate_normals(
     Args:
         scan: the points (``scan.xyz`` (N, 3) float32 metres). rng: (N,) float32 metres.
         valid: (N,) bool, usable returns. params: the profile's normal parameters.
+        stagger: destagger shifts cached between scans of one sensor (organised scans; None
+            measures them on this scan, 0.77 ms against a 0.3 ms check of the cached ones).
     Returns:
         normals: (N, 3) float32 unit, oriented towards the sensor; zeros where not ok.
         ok: (N,) bool.
     """
     if scan.grid is not None:
+        shifts = None if stagger is None else stagger.get(scan.grid, scan.xyz, valid)
         return _organised_flat(
-            scan.xyz, rng, valid, scan.grid, params.max_range_jump, True, DEFAULT_METHOD, None
+            scan.xyz, rng, valid, scan.grid, params.max_range_jump, True, DEFAULT_METHOD, shifts
         )
     projected = projected_normals(
         scan.xyz, rng, valid, params.max_range_jump, ring=scan.extra.get("ring")

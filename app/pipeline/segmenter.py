@@ -28,7 +28,13 @@ from app.pipeline.alpha import AlphaModel, GeometricAlpha
 from app.pipeline.calibration import calibrated_intensity
 from app.pipeline.classify import ModeClassifier, ModeTable
 from app.pipeline.fused import FusedClassifier, FusedModel
-from app.pipeline.geometry import estimate_normals, grid_is_plausible, prepare_points, take_rows
+from app.pipeline.geometry import (
+    StaggerCache,
+    estimate_normals,
+    grid_is_plausible,
+    prepare_points,
+    take_rows,
+)
 from app.profiles import CLASS_NAMES, QModel, SensorProfile
 from app.scan import Grid, Scan
 
@@ -141,6 +147,8 @@ class Segmenter:
         self.q = q
         self.version = version
         self.fused = fused
+        # One destagger cache per sensor profile, shared by the normals and the fused features.
+        self.stagger = fused.stagger if fused is not None else StaggerCache()
         self.alpha_max_rad = float(np.deg2rad(profile.alpha_max_deg))
 
     @classmethod
@@ -217,7 +225,7 @@ class Segmenter:
         clock.lap("prepare")
 
         # Invalid points' coordinates (NaN, 1e30, ...) are never read by the estimators.
-        normals, normal_ok = estimate_normals(scan, rng, valid, p.normals)
+        normals, normal_ok = estimate_normals(scan, rng, valid, p.normals, self.stagger)
         clock.lap("normals")
 
         selected = valid & normal_ok & (rng > p.near_range_m)
