@@ -156,10 +156,11 @@ def plain_smooth_normals(
 
 
 def plain_estimate_normals(
-    scan: Scan, rng: F32, valid: np.ndarray, params: NormalParams
+    scan: Scan, rng: F32, valid: np.ndarray, params: NormalParams, stagger: object = None
 ) -> tuple[F32, np.ndarray]:
-    """Organised scans: destagger into an (H, W) image, plain normals, back to scan order.
-    Unorganised ring scans: materialise the projected image, plain normals, back."""
+    """Organised scans: destagger into an (H, W) image (shifts measured on this scan: no
+    cache), plain normals, back to scan order. Unorganised ring scans: materialise the
+    projected image, plain normals, back."""
     n_pts = len(scan)
     normals = np.zeros((n_pts, 3), np.float32)
     ok = np.zeros(n_pts, bool)

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from app.errors import BadInput, InvalidParameter
-from app.pipeline import features as F
 from app.pipeline.alpha import GeometricAlpha
 from app.pipeline.features import (
     DEFAULT_FEATURES,
@@ -14,7 +13,6 @@ from app.pipeline.features import (
     PROJECTION_PHASES,
     FeatureParams,
     PointFeatures,
-    StaggerCache,
     beam_rows,
     column_stride,
     compute_features,
@@ -22,7 +20,6 @@ from app.pipeline.features import (
 )
 from app.pipeline.segmenter import ScanFeatures, Segmenter
 from app.profiles import builtin_profiles
-from app.scan import Grid
 from tests.simulator import (
     GRASS,
     GROUND_Z,
@@ -243,33 +240,6 @@ def test_phases_cover_every_column_grouping(sim: SimulatedScan, phys: ScanFeatur
     assert np.union1d(p0.points, p1.points).size == pytest.approx(phys.valid.sum(), rel=0.01)
     with pytest.raises(InvalidParameter):
         compute_features(sim.scan.xyz, phys, phys.grid, params, phase=2)
-
-
-def test_stagger_is_measured_once_and_rechecked(monkeypatch: pytest.MonkeyPatch) -> None:
-    stagger = np.tile([-1.0, 0.0, 1.0, 0.5], 16)  # degrees per beam, like an OS1-64
-    a = simulate(default_scene(), cols=1024, gain=OUSTER_LIKE_GAIN, beam_azimuth_deg=stagger)
-    b = simulate(default_scene(), cols=1024, gain=OUSTER_LIKE_GAIN,
-                 beam_azimuth_deg=-2 * stagger)
-    calls = []
-    real = F.stagger_shifts
-
-    def counting(*args: object) -> np.ndarray:
-        calls.append(1)
-        return real(*args)  # type: ignore[arg-type]
-
-    monkeypatch.setattr(F, "stagger_shifts", counting)
-    cache = StaggerCache()
-    grid = Grid(64, 1024, "column-major")
-    va = np.linalg.norm(a.scan.xyz, axis=1) > 0
-    s1 = cache.get(grid, a.scan.xyz, va)
-    s2 = cache.get(grid, a.scan.xyz, va)
-    assert len(calls) == 1 and s2 is s1
-    # a 2° spread of beam azimuths at 0.35° per column: shifts 5.7 columns apart, period 4
-    np.testing.assert_array_equal(s1, np.tile(s1[:4], 16))
-    assert abs(abs(int(s1[2]) - int(s1[0])) - 2.0 / (360 / 1024)) <= 1
-    vb = np.linalg.norm(b.scan.xyz, axis=1) > 0
-    s3 = cache.get(grid, b.scan.xyz, vb)
-    assert len(calls) == 2 and not np.array_equal(s3, s1)
 
 
 def test_bad_names_and_parameters_are_refused(

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from app.errors import BadInput, InvalidParameter
+from app.pipeline import geometry as G
 from app.pipeline.geometry import (
+    StaggerCache,
     _smallest_eigenvector,
     beam_directions,
     cos_incidence,
@@ -28,6 +30,7 @@ from app.scan import Grid, Scan
 from tests.conftest import DATA_DIR, RELLIS_OS1_LABELS, RELLIS_OS1_SCAN, require
 from tests.simulator import (
     GRASS,
+    OUSTER_LIKE_GAIN,
     TREE,
     Plane,
     SimulatedScan,
@@ -700,3 +703,30 @@ def test_other_grid_sizes(rows: int, cols: int, elevation: tuple[float, float]) 
     truth = s.grid.to_image(s.normals)
     assert ok.sum() > 0.5 * v.sum()
     assert np.median(angle_deg(n, truth)[ok]) < 0.3  # measured 0.03-0.11°
+
+
+def test_stagger_is_measured_once_and_rechecked(monkeypatch: pytest.MonkeyPatch) -> None:
+    stagger = np.tile([-1.0, 0.0, 1.0, 0.5], 16)  # degrees per beam, like an OS1-64
+    a = simulate(default_scene(), cols=1024, gain=OUSTER_LIKE_GAIN, beam_azimuth_deg=stagger)
+    b = simulate(default_scene(), cols=1024, gain=OUSTER_LIKE_GAIN,
+                 beam_azimuth_deg=-2 * stagger)
+    calls = []
+    real = G.stagger_shifts
+
+    def counting(*args: object) -> np.ndarray:
+        calls.append(1)
+        return real(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(G, "stagger_shifts", counting)
+    cache = StaggerCache()
+    grid = Grid(64, 1024, "column-major")
+    va = np.linalg.norm(a.scan.xyz, axis=1) > 0
+    s1 = cache.get(grid, a.scan.xyz, va)
+    s2 = cache.get(grid, a.scan.xyz, va)
+    assert len(calls) == 1 and s2 is s1
+    # a 2° spread of beam azimuths at 0.35° per column: shifts 5.7 columns apart, period 4
+    np.testing.assert_array_equal(s1, np.tile(s1[:4], 16))
+    assert abs(abs(int(s1[2]) - int(s1[0])) - 2.0 / (360 / 1024)) <= 1
+    vb = np.linalg.norm(b.scan.xyz, axis=1) > 0
+    s3 = cache.get(grid, b.scan.xyz, vb)
+    assert len(calls) == 2 and not np.array_equal(s3, s1)
