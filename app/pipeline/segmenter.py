@@ -231,8 +231,10 @@ class Segmenter:
         selected = valid & normal_ok & (rng > p.near_range_m)
         idx = np.flatnonzero(selected)
         alpha = np.full(len(scan), np.nan, dtype=np.float32)
-        alpha_model = _GEOMETRIC if geometric_alpha else self.alpha_model
-        alpha[idx] = alpha_model.predict(take_rows(normals, idx), take_rows(beams, idx))
+        if geometric_alpha:
+            alpha[idx] = _GEOMETRIC.predict_at(normals, beams, idx)
+        else:
+            alpha[idx] = self.alpha_model.predict(take_rows(normals, idx), take_rows(beams, idx))
         clock.lap("alpha")
         reflectivity = np.full(len(scan), np.nan, dtype=np.float32)
         reflectivity[idx] = calibrated_intensity(

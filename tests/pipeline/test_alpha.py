@@ -194,3 +194,22 @@ def test_geometric_alpha_is_the_angle_between_normal_and_beam() -> None:
     with pytest.raises(BadInput):
         g.predict(np.zeros((3, 3), np.float32), np.zeros((2, 3), np.float32))
     assert g.manifest["input"]["features"] == ["nx", "ny", "nz", "lx", "ly", "lz"]
+
+
+def test_geometric_predict_at_equals_predict_of_the_gathered_rows() -> None:
+    """The compiled pass gives predict()'s bits, NaN rows and grazing/clipped dots included."""
+    g = np.random.default_rng(5)
+    n = g.normal(size=(3000, 3)).astype(np.float32)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    b = g.normal(size=(3000, 3)).astype(np.float32)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    b[::10] = -n[::10] * np.float32(1.0000001)  # |n . l| just above 1: clipped to α = 0
+    n[5::97] = np.nan
+    idx = np.sort(g.choice(3000, 1700, replace=False))
+    geo = GeometricAlpha()
+    got = geo.predict_at(n, b, idx)
+    want = geo.predict(n[idx], b[idx])
+    np.testing.assert_array_equal(got, want)
+    assert np.isnan(got).any() and (got == 0).any()
+    with pytest.raises(BadInput):
+        geo.predict_at(n, b, np.array([3000]))

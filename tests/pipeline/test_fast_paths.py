@@ -27,7 +27,7 @@ import onnxruntime as ort
 import pytest
 
 from app.pipeline import segmenter as segmenter_module
-from app.pipeline.alpha import AlphaModel
+from app.pipeline.alpha import AlphaModel, GeometricAlpha
 from app.pipeline.geometry import (
     PreparedPoints,
     _smooth_half_cols,
@@ -352,3 +352,17 @@ def test_modes_files_force_the_mode_table() -> None:
     require_store()
     prof = json.loads(modes_files("velodyne-vlp32c")[PROFILE_FILE])
     assert prof["classifier"] == "modes" and prof["name"] == "velodyne-vlp32c"
+
+
+@pytest.mark.data
+def test_geometric_alpha_of_the_served_path_equals_predict_on_the_real_scan() -> None:
+    """The fused path's α (compiled, no gathers) = GeometricAlpha.predict of the rows."""
+    require(RELLIS_OS1_SCAN)
+    require_store()
+    seg = Segmenter.from_files(modes_files("ouster-os1-64"))
+    f = seg.features(kitti(RELLIS_OS1_SCAN), geometric_alpha=True)
+    idx = np.flatnonzero(f.selected)
+    assert idx.size > 30000
+    np.testing.assert_array_equal(f.alpha[idx], GeometricAlpha().predict(f.normals[idx],
+                                                                         f.beams[idx]))
+    assert np.isnan(f.alpha[~f.selected]).all()

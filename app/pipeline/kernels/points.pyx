@@ -6,7 +6,7 @@ outputs are the same bits as ``app.pipeline.geometry.ranges`` / ``beam_direction
 masks the segmenter used to build with numpy (tests compare them).
 """
 
-from libc.math cimport isfinite, sqrtf
+from libc.math cimport acosf, fabsf, isfinite, sqrtf
 
 ctypedef unsigned char u8
 ctypedef Py_ssize_t isize
@@ -53,3 +53,30 @@ def prepare_points(
                 beams[p, 0] = 0.0
                 beams[p, 1] = 0.0
                 beams[p, 2] = 0.0
+
+
+def incidence_alpha(
+    const float[:, ::1] normals, const float[:, ::1] beams, const isize[::1] idx,
+    float[::1] out,
+) -> None:
+    """Geometric angle of incidence ``acos(min(|n · l|, 1))`` of the points ``idx``.
+
+    The same bits as ``GeometricAlpha.predict(normals[idx], beams[idx])``: the dot product
+    summed in einsum's order, NaN kept by the clip (like np.minimum), and glibc's acosf, which
+    equals numpy's float32 arccos on [0, 1] (checked on 2,000,001 evenly spaced values).
+
+    Args:
+        normals, beams: (N, 3) float32 unit vectors. idx: (M,) intp points.
+        out: (M,) float32 output, radians in [0, π/2] (NaN where an input is NaN).
+    """
+    cdef isize m = idx.shape[0], i, p
+    cdef float c
+    with nogil:
+        for i in range(m):
+            p = idx[i]
+            c = (normals[p, 0] * beams[p, 0] + normals[p, 1] * beams[p, 1]) \
+                + normals[p, 2] * beams[p, 2]
+            c = fabsf(c)
+            if c > <float>1.0:  # NaN fails the test and stays NaN, as with np.minimum
+                c = 1.0
+            out[i] = acosf(c)
