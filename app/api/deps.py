@@ -1,4 +1,9 @@
-"""FastAPI dependencies: the service and settings come from the app, so tests can override them."""
+"""FastAPI dependencies: the service and settings come from the app, so tests can override them.
+
+Every dependency is ``async def`` although none awaits anything: FastAPI runs a plain ``def``
+dependency in the threadpool, a thread hop each (two per /segment request for the service
+lookup) for a dictionary read.
+"""
 
 from __future__ import annotations
 
@@ -13,19 +18,19 @@ from app.errors import Forbidden, NotReady, Unauthorized
 from app.service import LidarSegService
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     """The settings the app was created with."""
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_optional_service(request: Request) -> LidarSegService | None:
+async def get_optional_service(request: Request) -> LidarSegService | None:
     """The started service, or None while the lifespan has not run (yet)."""
     service: LidarSegService | None = getattr(request.app.state, "service", None)
     return service
 
 
-def get_service(
+async def get_service(
     service: Annotated[LidarSegService | None, Depends(get_optional_service)],
 ) -> LidarSegService:
     """The started service; 503 while the server is still starting."""
@@ -47,7 +52,7 @@ bearer_scheme = HTTPBearer(
 )
 
 
-def require_admin(
+async def require_admin(
     request: Request,
     settings: SettingsDep,
     _documented: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],

@@ -68,10 +68,12 @@ Logs and square roots are part of the definitions so that a network sees well-sc
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal, Protocol
 
@@ -209,6 +211,53 @@ def check_feature_names(names: Sequence[str]) -> tuple[str, ...]:
     return out
 
 
+# ---------------------------------------------------------------------------- scratch
+class _Scratch:
+    """Scratch arrays reused from scan to scan for values that do not escape a call: fresh
+    large numpy temporaries cost page faults on every scan. Buffers are kept with 25 %
+    headroom, so that scans with a few more rows than the last one reuse them too."""
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
+        """A C-contiguous array of ``shape`` and ``dtype`` (uninitialised)."""
+        size = math.prod(shape)
+        buf = self._bufs.get(name)
+        if buf is None or buf.dtype != np.dtype(dtype) or buf.size < size:
+            buf = np.empty(size + size // 4, dtype=dtype)
+            self._bufs[name] = buf
+        return buf[:size].reshape(shape)
+
+
+_POOL: list[_Scratch] = []
+_POOL_LOCK = threading.Lock()
+#: Scratch sets kept between calls (bounds memory under concurrency: ~6 MB each for OS1-64).
+_POOL_MAX = 2
+_HELD = threading.local()
+
+
+@contextlib.contextmanager
+def _scratch() -> Iterator[_Scratch]:
+    """A scratch set for the duration of one call, thread-safe: a thread holds one set at a
+    time, and calls nested inside it get the same set (so nested users take distinct
+    names), other threads other sets."""
+    held: _Scratch | None = getattr(_HELD, "ws", None)
+    if held is not None:
+        yield held
+        return
+    with _POOL_LOCK:
+        ws = _POOL.pop() if _POOL else _Scratch()
+    _HELD.ws = ws
+    try:
+        yield ws
+    finally:
+        _HELD.ws = None
+        with _POOL_LOCK:
+            if len(_POOL) < _POOL_MAX:
+                _POOL.append(ws)
+
+
 # ---------------------------------------------------------------------------- neighbourhoods
 class Neighbourhood(Protocol):
     """Cells (image cells or points) of a scan and their depth-gated windows.
@@ -218,7 +267,8 @@ class Neighbourhood(Protocol):
     ``rc`` (total,) each cell's range (0 for an empty cell); ``row_maps`` gives the cells of the
     feature rows (inner cells holding a valid point) and the row of every cell;
     ``window_sums`` sums each cell's window (itself included) of (C, total) channels, zero
-    outside the scan; ``rows_to_points`` turns per-row labels into a label for every valid
+    outside the scan (``window_labels``: the largest channel of those sums at given cells);
+    ``rows_to_points`` turns per-row labels into a label for every valid
     point (0 for the others).
     """
 
@@ -229,7 +279,12 @@ class Neighbourhood(Protocol):
     window_size: int
 
     def row_maps(self) -> tuple[Index, Index]: ...
-    def window_sums(self, channels: F32, centre_weight: float = 1.0) -> F32: ...
+    def window_sums(
+        self, channels: F32, centre_weight: float = 1.0, out: F32 | None = None
+    ) -> F32: ...
+    def window_labels(
+        self, channels: F32, rows: Index, ids: Labels, centre_weight: float = 1.0
+    ) -> Labels: ...
     def fill_padding(self, cells: np.ndarray) -> None: ...
     def rows_to_points(self, row_labels: Labels, row_of_cell: Index) -> Labels: ...
 
@@ -394,8 +449,11 @@ class ImageNeighbourhood:
             self._gates = (offs, g)
         return self._gates
 
-    def window_sums(self, channels: F32, centre_weight: float = 1.0) -> F32:
-        """Gated window sums of (C, total) cell channels; returns (C, total) float32.
+    def window_sums(
+        self, channels: F32, centre_weight: float = 1.0, out: F32 | None = None
+    ) -> F32:
+        """Gated window sums of (C, total) cell channels; returns (C, total) float32 (``out``
+        when given, which must not be ``channels``).
 
         Every cell first sums the cells of its own row within ±half_cols that pass its
         depth gate, then the row sums of the rows within ±half_rows whose centre cell passes
@@ -405,12 +463,25 @@ class ImageNeighbourhood:
         ch = np.ascontiguousarray(channels, dtype=np.float32)
         lay = self.lay
         offs, g = self._all_gates()
-        out = np.empty_like(ch)
-        hs = out if self.hr == 0 else np.empty_like(ch)
-        kern.window_sums(
-            ch, g, offs, 2 * self.hc, lay.pc, lay.total - lay.pc, lay.pr * lay.wp,
-            (lay.pr + lay.h) * lay.wp, float(np.float32(centre_weight)), hs, out,
-        )
+        res = np.empty_like(ch) if out is None else out
+        with _scratch() as ws:
+            hs = res if self.hr == 0 else ws.get("hs", ch.shape)
+            kern.window_sums(
+                ch, g, offs, 2 * self.hc, lay.pc, lay.total - lay.pc, lay.pr * lay.wp,
+                (lay.pr + lay.h) * lay.wp, float(np.float32(centre_weight)), hs, res,
+            )
+        return res
+
+    def window_labels(
+        self, channels: F32, rows: Index, ids: Labels, centre_weight: float = 1.0
+    ) -> Labels:
+        """(M,) uint32 ``ids[argmax_c]`` of the window sums of (K, total) float32 scores
+        ``channels`` at the cells ``rows`` (M,) intp (the first on ties; a NaN wins from where
+        it appears); ``ids`` (K,) uint32. The sums live in scratch: they do not escape."""
+        out = np.empty(rows.size, dtype=np.uint32)
+        with _scratch() as ws:
+            sums = self.window_sums(channels, centre_weight, out=ws.get("lab", channels.shape))
+            kern.argmax_labels(sums, rows, np.ascontiguousarray(ids, dtype=np.uint32), out)
         return out
 
     def fill_padding(self, cells: np.ndarray) -> None:
@@ -483,6 +554,22 @@ def beam_rows(elevation_deg: F32, min_gap_deg: float = 0.15) -> tuple[Index, int
     m = elevation_deg.size
     if m == 0:
         return np.zeros(0, dtype=np.intp), 1
+    c = _beam_centres(elevation_deg, min_gap_deg)
+    if c is None:
+        return np.zeros(m, dtype=np.intp), 1
+    up = np.searchsorted(_beam_bounds(c), elevation_deg)  # 0 = lowest beam
+    return (c.size - 1 - up).astype(np.intp), int(c.size)
+
+
+def _beam_bounds(c: F32) -> F32:
+    """(B - 1,) float32 boundaries (degrees) between the (B,) float32 beam centres ``c``."""
+    return 0.5 * (c[1:] + c[:-1])
+
+
+def _beam_centres(elevation_deg: F32, min_gap_deg: float) -> F32 | None:
+    """(B,) float32 ascending elevations (degrees) of the beams :func:`beam_rows` finds in
+    (M > 0,) float32 elevations, None when there is no peak."""
+    m = elevation_deg.size
     width = np.float32(0.05)
     lo = np.float32(np.floor(float(elevation_deg.min())) - 1.0)
     b = ((elevation_deg - lo) / width).astype(np.intp)
@@ -492,7 +579,7 @@ def beam_rows(elevation_deg: F32, min_gap_deg: float = 0.15) -> tuple[Index, int
     interior = sm[1:-1]
     peak = np.flatnonzero((interior >= sm[:-2]) & (interior > sm[2:]) & (interior >= thr)) + 1
     if peak.size == 0:
-        return np.zeros(m, dtype=np.intp), 1
+        return None
     centres = lo + (peak.astype(np.float32) + np.float32(0.5)) * width
     keep = [0]
     for i in range(1, centres.size):  # merge peaks closer than the gap (at most ~128 peaks)
@@ -501,10 +588,7 @@ def beam_rows(elevation_deg: F32, min_gap_deg: float = 0.15) -> tuple[Index, int
                 keep[-1] = i
         else:
             keep.append(i)
-    c = centres[keep]
-    bounds = 0.5 * (c[1:] + c[:-1])
-    up = np.searchsorted(bounds, elevation_deg)  # 0 = lowest beam
-    return (c.size - 1 - up).astype(np.intp), int(c.size)
+    return centres[keep]
 
 
 class ProjectedNeighbourhood(ImageNeighbourhood):
@@ -530,29 +614,34 @@ class ProjectedNeighbourhood(ImageNeighbourhood):
             raise InvalidParameter(f"phase must be in [0, {PROJECTION_PHASES}), got {phase}")
         n = xyz.shape[0]
         r_ext = _point_ranges(rng, valid)
-        use = np.flatnonzero(r_ext[:n] > 0)
-        p = xyz[use].astype(np.float32, copy=False)
-        r = r_ext[use]
-        elev = np.degrees(np.arcsin(np.clip(p[:, 2] / r, -1.0, 1.0))).astype(np.float32)
-        rows, h = beam_rows(elev)
         wr = int(params.target_cols)
-        az = np.arctan2(p[:, 1], p[:, 0])
-        # phase p shifts the bins by p / PROJECTION_PHASES of a bin (training augmentation)
-        shift = np.float32(np.pi + 2 * np.pi * phase / (PROJECTION_PHASES * wr))
-        cols = ((az + shift) * np.float32(wr / (2 * np.pi))).astype(np.intp)
-        cols %= wr
         pr, pc = params.half_rows, max(params.half_cols, 2)
-        wp = wr + 2 * pc
-        cell = (rows + pr) * wp + pc + cols
-        cell_of = np.full(n, -1, dtype=np.intp)
-        cell_of[use] = cell
-        lay = _ProjectedLayout(h, wr, pr, pc, cell_of)
-        cells = np.full(lay.total, n, dtype=np.intp)
-        cells[cell] = use  # the last point of a cell is its primary
-        cells[lay.pad] = cells[lay.canon[lay.pad]]
+        with _scratch() as ws:
+            use = ws.get("use", (n,), np.intp)
+            p = ws.get("p", (3, n))
+            elev = ws.get("elev", (n,))
+            u = kern.valid_points(np.asarray(xyz, dtype=np.float32), r_ext, use, p, elev)
+            use, p, elev = use[:u], p[:, :u], elev[:u]
+            # The transcendentals stay in numpy (contiguous float32 in and out, like the
+            # reference's): elevation in degrees, azimuth in radians.
+            np.degrees(np.arcsin(elev, out=elev), out=elev)
+            c = _beam_centres(elev, 0.15) if u else None
+            h = 1 if c is None else int(c.size)
+            bounds = np.zeros(0, np.float32) if c is None else _beam_bounds(c)
+            az = np.arctan2(p[1], p[0], out=ws.get("az", (u,)))
+            # phase p shifts the bins by p / PROJECTION_PHASES of a bin (training augmentation)
+            shift = np.float32(np.pi + 2 * np.pi * phase / (PROJECTION_PHASES * wr))
+            cell_of = np.empty(n, dtype=np.intp)
+            lay = _ProjectedLayout(h, wr, pr, pc, cell_of)
+            cells = np.empty(lay.total, dtype=np.intp)
+            rc = np.empty(lay.total, dtype=np.float32)
+            kern.project_cells(
+                use, elev, bounds, az, float(shift), float(np.float32(wr / (2 * np.pi))), wr,
+                pr, pc, lay.pad, lay.canon, r_ext, cell_of, cells, rc,
+            )
         self.lay = lay  # type: ignore[assignment]
         self.n_points = n
-        self._init_windows(params, r_ext, cells, r_ext[cells])
+        self._init_windows(params, r_ext, cells, rc)
 
 
 class PointNeighbourhood:
@@ -595,17 +684,30 @@ class PointNeighbourhood:
         # Column 0 of a k-nearest search is the query point itself (distance 0).
         self.self_col = 0
 
-    def window_sums(self, channels: F32, centre_weight: float = 1.0) -> F32:
+    def window_sums(
+        self, channels: F32, centre_weight: float = 1.0, out: F32 | None = None
+    ) -> F32:
         """Gated sums over each point's neighbours (itself included, ``centre_weight``
-        times): (C, N + 1) -> (C, N + 1)."""
+        times): (C, N + 1) -> (C, N + 1) float32 (``out`` when given)."""
         ch = np.asarray(channels, dtype=np.float32)
         w = self.gate
         if centre_weight != 1.0:
             w = w.copy()
             w[:, self.self_col] *= np.float32(centre_weight)
-        out = np.empty_like(ch)
+        out = np.empty_like(ch) if out is None else out
         for i in range(ch.shape[0]):
             out[i] = np.einsum("nk,nk->n", ch[i][self.nb], w)
+        return out
+
+    def window_labels(
+        self, channels: F32, rows: Index, ids: Labels, centre_weight: float = 1.0
+    ) -> Labels:
+        """(M,) uint32 ``ids[argmax_c]`` of the window sums of (K, N + 1) float32 scores at
+        the cells ``rows`` (M,) intp (the first on ties; a NaN wins from where it appears);
+        ``ids`` (K,) uint32."""
+        out = np.empty(rows.size, dtype=np.uint32)
+        kern.argmax_labels(self.window_sums(channels, centre_weight), rows,
+                           np.ascontiguousarray(ids, dtype=np.uint32), out)
         return out
 
     def row_maps(self) -> tuple[Index, Index]:
@@ -674,10 +776,11 @@ class PointFeatures:
     row_of_cell: Index
     timing_ms: dict[str, float] = field(default_factory=dict)
 
-    def to_cells(self, per_row: F32) -> F32:
+    def to_cells(self, per_row: F32, out: F32 | None = None) -> F32:
         """(C, M) float32 per-row values (any strides) -> (C, total) cells (0 in cells without
-        a row; the wrapped padding of an image filled in)."""
-        cells = np.empty((per_row.shape[0], self.row_of_cell.shape[0]), dtype=np.float32)
+        a row; the wrapped padding of an image filled in), into ``out`` when given."""
+        shape = (per_row.shape[0], self.row_of_cell.shape[0])
+        cells = np.empty(shape, dtype=np.float32) if out is None else out
         kern.to_cells(np.asarray(per_row, dtype=np.float32), self.row_of_cell, cells)
         return cells
 
@@ -810,96 +913,112 @@ def compute_features(
         return np.array([col.get(nm, -1) for nm in wanted], dtype=np.intp)
 
     f32 = np.float32
-    # Feature-major while computing (every kernel writes contiguous rows), transposed once.
-    fm = np.empty((len(names), m), dtype=np.float32)
-    # x, y, z, R, 1 + I R², the cosine log_rho divides by, normal ok (see point_block).
-    prim = np.empty((7, m), dtype=np.float32)
-    nrm = np.asarray(physics.normals, dtype=np.float32)
-    kern.point_block(
-        pts, np.asarray(x, dtype=np.float32),
-        np.ascontiguousarray(physics.rng, dtype=np.float32),
-        np.ascontiguousarray(physics.intensity, dtype=np.float32), nrm,
-        np.asarray(physics.beams, dtype=np.float32), _u8(physics.normal_ok),
-        float(f32(params.near_range_m)), float(f32(math.cos(math.radians(params.alpha_max_deg)))),
-        prim, fm, cols("cos_incidence", "rho_defined", "normal_z", "normal_ok", "sqrt_range"),
-    )
-    px, py, z, r, nok = prim[0], prim[1], prim[2], prim[3], prim[6]
-    lap("gather")
-
-    # The logarithms stay in numpy (its SIMD log may differ from libm's by an ulp).
-    log_irr = np.log(prim[4], out=fm[col["log_irr"]] if "log_irr" in col else prim[4])
-    if "log_rho" in col:
-        np.subtract(log_irr, np.log(prim[5], out=prim[5]), out=fm[col["log_rho"]])
-    lap("pointwise")
-
-    if want & set(_GROUND):
-        e = params.ground_extent_m
-        side_f = math.ceil(2 * e / params.fine_cell_m)
-        side = math.ceil(2 * e / params.coarse_cell_m)
-        ratio = params.coarse_cell_m / params.fine_cell_m
-        # Coarse cells that are blocks of fine cells come from the fine ones (no float pass).
-        block = int(ratio) if ratio == int(ratio) and side_f == side * int(ratio) else 0
-        lo_f = np.empty(side_f * side_f, dtype=np.float32)
-        hi_f = np.empty_like(lo_f)
-        lo_c = np.empty(side * side, dtype=np.float32)
-        hi_c, min3 = np.empty_like(lo_c), np.empty_like(lo_c)
-        kern.ground_block(
-            px, py, z, float(f32(e)), float(f32(1.0 / params.fine_cell_m)), side_f,
-            float(f32(1.0 / params.coarse_cell_m)), side, block, lo_f, hi_f, lo_c, hi_c, min3,
-            np.empty(side_f, dtype=np.intp), fm,
-            cols("height_fine", "height_coarse", "below_top_fine", "below_top_coarse"),
-        )
-        if "height_above_sensor_ground" in col:
-            g0 = f32(_sensor_ground(lo_c, side, params.coarse_cell_m, e))
-            np.subtract(z, g0, out=fm[col["height_above_sensor_ground"]])
-        lap("ground")
-
-    if any(nm.startswith("win_") or nm in _SHAPE for nm in names):
-        chans = [np.ones(m, np.float32), log_irr, log_irr * log_irr, z, z * z]
-        if "win_range_std" in want:
-            chans += [r, r * r]
-        if "win_normal_coherence" in want:
-            nxyz = [np.take(nrm[:, i], pts) * nok for i in range(3)]
-            chans += [*nxyz, nok]
-        if want & set(_SHAPE):
-            chans += [px, py, px * px, px * py, px * z, py * py, py * z]
-        cells = np.empty((len(chans), rid.shape[0]), dtype=np.float32)
-        kern.to_cells(np.stack(chans), rid, cells)
-        lap("window_cells")
-        sums = nbh.window_sums(cells)
-        lap("window")
-        inv = np.empty(m, dtype=np.float32)
-        kern.window_stats(
-            sums, rows, float(f32(1.0 / nbh.window_size)), inv, fm,
-            cols("win_intensity_mean", "win_intensity_std", "win_z_std", "win_fill"),
-        )
-        if len(chans) > 5:  # features off by default: numpy on the rows
-            s = np.take(sums, rows, axis=1)
-            _extra_window_features(s, inv, r, want, col, fm)
-        lap("window_stats")
-
+    # Row-major (M, F) written directly by the kernels (one cache line per row at F = 16);
+    # fresh, since it escapes. Everything else per scan lives in reused scratch.
     mat = np.empty((m, len(names)), dtype=np.float32)
-    kern.transpose(fm, mat)
-    lap("assemble")
+    with _scratch() as ws:
+        # x, y, z, R, 1 + I R², the cosine log_rho divides by, normal ok (see point_block).
+        prim = ws.get("prim", (7, m))
+        nrm = np.asarray(physics.normals, dtype=np.float32)
+        kern.point_block(
+            pts, np.asarray(x, dtype=np.float32),
+            np.ascontiguousarray(physics.rng, dtype=np.float32),
+            np.ascontiguousarray(physics.intensity, dtype=np.float32), nrm,
+            np.asarray(physics.beams, dtype=np.float32), _u8(physics.normal_ok),
+            float(f32(params.near_range_m)),
+            float(f32(math.cos(math.radians(params.alpha_max_deg)))),
+            prim, mat, cols("cos_incidence", "rho_defined", "normal_z", "normal_ok",
+                            "sqrt_range"),
+        )
+        px, py, z, r, nok = prim[0], prim[1], prim[2], prim[3], prim[6]
+        lap("gather")
+
+        # The logarithms stay in numpy (its SIMD log may differ from libm's by an ulp).
+        log_irr = np.log(prim[4], out=prim[4])
+        if "log_rho" in col:
+            np.log(prim[5], out=prim[5])
+        kern.log_columns(prim, mat, col.get("log_irr", -1), col.get("log_rho", -1))
+        lap("pointwise")
+
+        if want & set(_GROUND):
+            _ground_features(ws, px, py, z, params, mat,
+                             cols(*_GROUND), "height_above_sensor_ground" in col)
+            lap("ground")
+
+        if any(nm.startswith("win_") or nm in _SHAPE for nm in names):
+            extra = want & {"win_range_std", "win_normal_coherence", *_SHAPE}
+            if not extra:
+                # the default channels straight into the cells (no per-row stack)
+                cells = ws.get("cells", (5, rid.shape[0]))
+                kern.default_channels(log_irr, z, rid, cells)
+            else:
+                chans = [np.ones(m, np.float32), log_irr, log_irr * log_irr, z, z * z]
+                if "win_range_std" in want:
+                    chans += [r, r * r]
+                if "win_normal_coherence" in want:
+                    nxyz = [np.take(nrm[:, i], pts) * nok for i in range(3)]
+                    chans += [*nxyz, nok]
+                if want & set(_SHAPE):
+                    chans += [px, py, px * px, px * py, px * z, py * py, py * z]
+                cells = ws.get("cells", (len(chans), rid.shape[0]))
+                kern.to_cells(np.stack(chans), rid, cells)
+            lap("window_cells")
+            sums = nbh.window_sums(cells, out=ws.get("sums", cells.shape))
+            lap("window")
+            inv = ws.get("inv", (m,))
+            kern.window_stats(
+                sums, rows, float(f32(1.0 / nbh.window_size)), inv, mat,
+                cols("win_intensity_mean", "win_intensity_std", "win_z_std", "win_fill"),
+            )
+            if extra:  # features off by default: numpy on the rows
+                _extra_window_features(np.take(sums, rows, axis=1), inv, r, want, col, mat)
+            lap("window_stats")
     return PointFeatures(mat, rows, names, nbh, valid, rid, timing)
+
+
+def _ground_features(
+    ws: _Scratch, px: F32, py: F32, z: F32, params: FeatureParams, mat: F32, cols: Index,
+    above_ground: bool,
+) -> None:
+    """The height features (columns ``cols`` of :data:`_GROUND` order, -1 = not wanted) of
+    the rows into ``mat`` (M, F) float32, from their (M,) float32 x, y, z in metres."""
+    f32 = np.float32
+    e = params.ground_extent_m
+    side_f = math.ceil(2 * e / params.fine_cell_m)
+    side = math.ceil(2 * e / params.coarse_cell_m)
+    ratio = params.coarse_cell_m / params.fine_cell_m
+    # Coarse cells that are blocks of fine cells come from the fine ones (no float pass).
+    block = int(ratio) if ratio == int(ratio) and side_f == side * int(ratio) else 0
+    m = z.shape[0]
+    lo_f, hi_f = ws.get("lo_f", (side_f * side_f,)), ws.get("hi_f", (side_f * side_f,))
+    lo_c, hi_c = ws.get("lo_c", (side * side,)), ws.get("hi_c", (side * side,))
+    min3 = ws.get("min3", (side * side,))
+    kf, kc = ws.get("kf", (m,), np.intp), ws.get("kc", (m,), np.intp)
+    kern.ground_cells(
+        px, py, z, float(f32(e)), float(f32(1.0 / params.fine_cell_m)), side_f,
+        float(f32(1.0 / params.coarse_cell_m)), side, block, lo_f, hi_f, lo_c, hi_c, min3,
+        ws.get("coarse_of", (side_f,), np.intp), kf, kc,
+    )
+    g0 = f32(_sensor_ground(lo_c, side, params.coarse_cell_m, e)) if above_ground else f32(0)
+    kern.ground_features(z, kf, kc, lo_f, hi_f, hi_c, min3, float(g0), mat, cols)
 
 
 def _extra_window_features(
     s: F32, inv: F32, r: F32, want: set[str], col: dict[str, int], fm: F32
 ) -> None:
-    """win_range_std, win_normal_coherence and the shape features into their rows of ``fm``
-    (F, M), from (C, M) float32 window sums of the rows (channels in compute_features'
-    order), inv (M,) 1 / max(count, 1) and r (M,) ranges in m."""
+    """win_range_std, win_normal_coherence and the shape features into their columns of
+    ``fm`` (M, F) float32, from (C, M) float32 window sums of the rows (channels in
+    compute_features' order), inv (M,) 1 / max(count, 1) and r (M,) ranges in m."""
     zero, one = np.float32(0.0), np.float32(1.0)
     k = 5
     if "win_range_std" in want:
         mr = s[k] * inv
         sr = np.sqrt(np.maximum(s[k + 1] * inv - mr * mr, zero))
-        fm[col["win_range_std"]] = np.sqrt(100 * sr / np.maximum(r, np.float32(1e-3)))
+        fm[:, col["win_range_std"]] = np.sqrt(100 * sr / np.maximum(r, np.float32(1e-3)))
         k += 2
     if "win_normal_coherence" in want:
         nn = np.maximum(s[k + 3], one)
-        fm[col["win_normal_coherence"]] = np.sqrt(
+        fm[:, col["win_normal_coherence"]] = np.sqrt(
             s[k] * s[k] + s[k + 1] * s[k + 1] + s[k + 2] * s[k + 2]
         ) / nn
         k += 4
@@ -908,4 +1027,4 @@ def _extra_window_features(
                         s[k + 6], s[4]])
         for name, v in zip(_SHAPE, _eigen_shape(mom, inv, s[0] >= 3), strict=True):
             if name in col:
-                fm[col[name]] = v
+                fm[:, col[name]] = v

@@ -37,6 +37,7 @@ from app.pipeline.features import (
     FeatureParams,
     PointFeatures,
     StaggerCache,
+    _scratch,
     check_feature_names,
     compute_features,
 )
@@ -209,13 +210,20 @@ def smooth_labels(
     per_row = np.asarray(scores, dtype=np.float32).T
     if smoothing.passes == 0:
         return feats.labels_from_rows(best_class(per_row, class_ids))
-    cells = feats.to_cells(per_row)
-    for i in range(smoothing.passes):
-        if i:
+    cw = smoothing.centre_weight
+    with _scratch() as ws:
+        cells = feats.to_cells(per_row, out=ws.get("scores", (per_row.shape[0],
+                                                              feats.row_of_cell.size)))
+        # Every pass but the last over all cells; the last one only at the rows, fused with
+        # the argmax (no (K, total) sums written).
+        for i in range(smoothing.passes - 1):
+            if i:
+                nbh.fill_padding(cells)
+            cells = nbh.window_sums(cells, centre_weight=cw)
+        if smoothing.passes > 1:
             nbh.fill_padding(cells)
-        cells = nbh.window_sums(cells, centre_weight=smoothing.centre_weight)
-    row_labels = np.empty(feats.rows.size, dtype=np.uint32)
-    kern.argmax_labels(cells, feats.rows, np.asarray(class_ids, dtype=np.uint32), row_labels)
+        row_labels = nbh.window_labels(cells, feats.rows,
+                                       np.asarray(class_ids, dtype=np.uint32), cw)
     return feats.labels_from_rows(row_labels)
 
 

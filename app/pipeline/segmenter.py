@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Protocol
@@ -69,7 +70,9 @@ class ScanFeatures:
     alpha, reflectivity: (N,) f32, NaN outside ``selected``; α in radians, ρ̂ = I R² / cos α.
         α comes from the profile's α model, except on the fused path, which uses geometric α
         (``alpha_source``): the fused model reads cos α = |n·l| itself, and the α network
-        would cost ~8 ms per OS1-64 scan for nothing it uses.
+        would cost ~6 ms per OS1-64 scan for nothing it uses. Geometric α and its ρ̂ are
+        computed on first access (the fused path's labels never read them: 1.7 ms per OS1-64
+        scan saved when the response carries labels only); the model's α is computed at once.
     grid: the range-image layout the normals used (None: unorganised).
     alpha_source: ``"model"`` or ``"geometric"``.
     """
@@ -81,13 +84,29 @@ class ScanFeatures:
     beams: F32
     normal_ok: npt.NDArray[np.bool_]
     selected: npt.NDArray[np.bool_]
-    alpha: F32
-    reflectivity: F32
     intensity_scale: float
     organised: bool
     timing_ms: dict[str, float] = field(default_factory=dict)
     grid: Grid | None = None
     alpha_source: str = "model"
+    #: Computes (alpha, reflectivity) when they were not computed up front.
+    calibrate: Callable[[ScanFeatures], tuple[F32, F32]] | None = field(default=None, repr=False)
+    _calibrated: tuple[F32, F32] | None = field(default=None, repr=False)
+
+    @property
+    def alpha(self) -> F32:
+        return self._alpha_rho()[0]
+
+    @property
+    def reflectivity(self) -> F32:
+        return self._alpha_rho()[1]
+
+    def _alpha_rho(self) -> tuple[F32, F32]:
+        if self._calibrated is None:
+            if self.calibrate is None:
+                raise NotFitted("these features carry no angle of incidence")
+            self._calibrated = self.calibrate(self)
+        return self._calibrated
 
 
 @dataclass
@@ -229,34 +248,47 @@ class Segmenter:
         clock.lap("normals")
 
         selected = valid & normal_ok & (rng > p.near_range_m)
-        idx = np.flatnonzero(selected)
-        alpha = np.full(len(scan), np.nan, dtype=np.float32)
-        if geometric_alpha:
-            alpha[idx] = _GEOMETRIC.predict_at(normals, beams, idx)
-        else:
-            alpha[idx] = self.alpha_model.predict(take_rows(normals, idx), take_rows(beams, idx))
-        clock.lap("alpha")
-        reflectivity = np.full(len(scan), np.nan, dtype=np.float32)
-        reflectivity[idx] = calibrated_intensity(
-            intensity[idx], rng[idx], alpha[idx], self.alpha_max_rad
-        )
-        clock.lap("calibration")
-        return ScanFeatures(
-            intensity=np.where(finite, intensity, np.nan).astype(np.float32, copy=False),
+        intensity = np.where(finite, intensity, np.nan).astype(np.float32, copy=False)
+        feats = ScanFeatures(
+            intensity=intensity,
             rng=rng,
             valid=valid,
             normals=normals,
             beams=beams,
             normal_ok=normal_ok,
             selected=selected,
-            alpha=alpha,
-            reflectivity=reflectivity,
             intensity_scale=scale,
             organised=scan.grid is not None,
             timing_ms=clock.timing,
             grid=scan.grid,
             alpha_source="geometric" if geometric_alpha else "model",
+            calibrate=self._calibrate,
         )
+        if not geometric_alpha:
+            _ = feats.reflectivity  # computed and timed now: the mode classifier needs ρ̂
+        return feats
+
+    def _calibrate(self, f: ScanFeatures) -> tuple[F32, F32]:
+        """(α, ρ̂) (N,) float32 of the selected points of ``f``, NaN elsewhere; times the
+        "alpha" and "calibration" stages into ``f.timing_ms``."""
+        t = time.perf_counter()
+        idx = np.flatnonzero(f.selected)
+        n = f.selected.shape[0]
+        alpha = np.full(n, np.nan, dtype=np.float32)
+        if f.alpha_source == "geometric":
+            alpha[idx] = _GEOMETRIC.predict_at(f.normals, f.beams, idx)
+        else:
+            alpha[idx] = self.alpha_model.predict(
+                take_rows(f.normals, idx), take_rows(f.beams, idx)
+            )
+        t1 = time.perf_counter()
+        reflectivity = np.full(n, np.nan, dtype=np.float32)
+        reflectivity[idx] = calibrated_intensity(
+            f.intensity[idx], f.rng[idx], alpha[idx], self.alpha_max_rad
+        )
+        f.timing_ms["alpha"] = (t1 - t) * 1e3
+        f.timing_ms["calibration"] = (time.perf_counter() - t1) * 1e3
+        return alpha, reflectivity
 
     @property
     def classifier_kind(self) -> ClassifierKind:

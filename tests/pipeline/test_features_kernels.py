@@ -609,3 +609,97 @@ def test_real_os1_scan(rellis_os1: tuple[Path, Path]) -> None:
 @pytest.mark.data
 def test_real_vlp_scan(rellis_vlp: tuple[Path, Path]) -> None:
     real_scan_same(kitti(rellis_vlp[0]), "velodyne-vlp32c", organised=False)
+
+
+# ---------------------------------------------------------------------------- new kernels
+def test_projection_beam_search_is_numpy_searchsorted() -> None:
+    """project_cells' beam rows: numpy's searchsorted (left side, NaN after everything),
+    including values on, below and above the bounds."""
+    from app.pipeline.kernels import features as kern
+
+    bounds = np.array([-10.0, -5.0, -5.0, 0.0, 2.5], dtype=np.float32)
+    elev = np.array([-20, -10, -7, -5, -4.9, 0, 1, 2.5, 3, 90, np.nan, -np.inf, np.inf],
+                    dtype=np.float32)
+    u = elev.size
+    n = u + 3  # three points not projected
+    use = np.arange(3, n, dtype=np.intp)
+    wr, pr, pc = 64, 2, 2
+    h = bounds.size + 1
+    lay = F._ProjectedLayout(h, wr, pr, pc, np.empty(n, np.intp))
+    az = np.linspace(-np.pi, np.pi, u, endpoint=False).astype(np.float32)
+    r_ext = np.arange(1, n + 2, dtype=np.float32)
+    r_ext[n] = 0
+    cell_of = np.empty(n, np.intp)
+    cells = np.empty(lay.total, np.intp)
+    rc = np.empty(lay.total, np.float32)
+    shift, scale = np.float32(np.pi), np.float32(wr / (2 * np.pi))
+    kern.project_cells(use, elev, bounds, az, float(shift), float(scale), wr, pr, pc,
+                       lay.pad, lay.canon, r_ext, cell_of, cells, rc)
+    rows = bounds.size - np.searchsorted(bounds, elev)
+    cols = ((az + shift) * scale).astype(np.intp) % wr
+    wp = wr + 2 * pc
+    exp_cell = (rows + pr) * wp + pc + cols
+    np.testing.assert_array_equal(cell_of[3:], exp_cell)
+    np.testing.assert_array_equal(cell_of[:3], -1)
+    exp_cells = np.full(lay.total, n, dtype=np.intp)
+    exp_cells[exp_cell] = use
+    exp_cells[lay.pad] = exp_cells[lay.canon[lay.pad]]
+    np.testing.assert_array_equal(cells, exp_cells)
+    np.testing.assert_array_equal(rc, r_ext[exp_cells])
+
+
+def test_valid_points_clip_like_numpy() -> None:
+    from app.pipeline.kernels import features as kern
+
+    g = np.random.default_rng(2)
+    xyz4 = g.normal(size=(500, 4)).astype(np.float32)
+    xyz = xyz4[:, :3]  # strided, like a KITTI scan's view
+    r_ext = np.zeros(501, np.float32)
+    r_ext[:500] = np.abs(g.normal(size=500)).astype(np.float32)  # often < |z|: clipped
+    r_ext[::7] = 0
+    xyz4[5, 2] = np.nan
+    use = np.empty(500, np.intp)
+    p = np.empty((3, 500), np.float32)
+    s = np.empty(500, np.float32)
+    u = kern.valid_points(xyz, r_ext, use, p, s)
+    exp_use = np.flatnonzero(r_ext[:500] > 0)
+    assert u == exp_use.size
+    np.testing.assert_array_equal(use[:u], exp_use)
+    np.testing.assert_array_equal(p[:, :u], xyz[exp_use].T)
+    exp = np.clip(xyz[exp_use, 2] / r_ext[exp_use], -1.0, 1.0)
+    np.testing.assert_array_equal(s[:u].view(np.uint32), exp.view(np.uint32))
+
+
+def test_window_labels_are_argmax_of_window_sums(organised: Any, projected: Any) -> None:
+    for (scan, phys), params in ((organised, DEFAULT_PARAMS), (projected, DEFAULT_PARAMS),
+                                 (projected, FeatureParams(unorganised="knn"))):
+        pf = compute_features(scan.xyz, phys, phys.grid, params)
+        nbh = pf.neighbourhood
+        cells = pf.to_cells(fake_scores(pf).T)
+        for cw in (0.0, 2.0):
+            got = nbh.window_labels(cells, pf.rows, np.asarray(IDS, np.uint32), cw)
+            sums = np.take(nbh.window_sums(cells, cw), pf.rows, axis=1)
+            np.testing.assert_array_equal(got, np.asarray(IDS, np.uint32)[ref_argmax_rows(sums)])
+
+
+def test_scratch_reuse_never_leaks_into_results(organised: Any, projected: Any) -> None:
+    """Results that escape do not alias the reused scratch: featurising other scans
+    afterwards (also from other threads at the same time) leaves them unchanged."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    scans = [(organised[0].xyz, organised[1], organised[1].grid),
+             (projected[0].xyz, projected[1], None)]
+    first = [compute_features(x, ph, gr) for x, ph, gr in scans]
+    kept = [pf.matrix.copy() for pf in first]
+    labels = [smooth_labels(fake_scores(pf), pf, IDS, SmoothingParams()) for pf in first]
+    with ThreadPoolExecutor(4) as ex:
+        again = list(ex.map(lambda i: compute_features(*scans[i % 2]), range(8)))
+        relab = list(ex.map(
+            lambda i: smooth_labels(fake_scores(again[i]), again[i], IDS, SmoothingParams()),
+            range(8)))
+    for i, pf in enumerate(again):
+        np.testing.assert_array_equal(pf.matrix, kept[i % 2])
+        np.testing.assert_array_equal(relab[i], labels[i % 2])
+    for pf, mat in zip(first, kept, strict=True):
+        np.testing.assert_array_equal(pf.matrix, mat)
+        assert not np.shares_memory(pf.matrix, again[0].matrix)

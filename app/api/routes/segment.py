@@ -122,6 +122,8 @@ def _run(
     )
     t1 = time.perf_counter()
     result, decision = service.segment(scan, sensor=sensor, intensity_scale=intensity_scale)
+    if response_type == NPY:
+        _ = result.features.reflectivity  # α and ρ̂ of the fused path are computed on demand
     t2 = time.perf_counter()
     timing = {"decode": (t1 - t0) * 1e3, **result.features.timing_ms}
     timing["pipeline"] = (t2 - t1) * 1e3  # the whole service call, stages above included

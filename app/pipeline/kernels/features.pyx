@@ -265,34 +265,113 @@ def labels_to_points(
             out[p] = row_lab[j] if j < m else 0
 
 
-def transpose(const float[:, ::1] fm, float[:, ::1] mat) -> None:
-    """mat[i, c] = fm[c, i]: (F, M) float32 feature-major -> (M, F) float32 row-major."""
-    cdef isize nf = fm.shape[0], m = fm.shape[1], i, c
+# ---------------------------------------------------------------------------- projection
+def valid_points(
+    const float[:, :] xyz, const float[::1] r_ext, isize[::1] use, float[:, ::1] p,
+    float[::1] sin_el,
+) -> isize:
+    """The points with a return, their coordinates and the sine of their elevation.
+
+    use[u] = the u-th point p with r_ext[p] > 0; p[:, u] its x, y, z (m);
+    sin_el[u] = ``clip(z / R, -1, 1)`` (NaN propagates, like np.clip).
+
+    Args:
+        xyz: (N, 3) float32 metres, any strides. r_ext: (N + 1,) float32 ranges (0 = none).
+        use: (N,) intp output. p: (3, N) float32 output. sin_el: (N,) float32 output.
+    Returns:
+        U, the number of points written.
+    """
+    cdef isize n = xyz.shape[0], q, u = 0
+    cdef float r, z
     with nogil:
-        for i in range(m):
-            for c in range(nf):
-                mat[i, c] = fm[c, i]
+        for q in range(n):
+            r = r_ext[q]
+            if r > <float>0.0:
+                z = xyz[q, 2]
+                use[u] = q
+                p[0, u] = xyz[q, 0]
+                p[1, u] = xyz[q, 1]
+                p[2, u] = z
+                sin_el[u] = _min(_max(z / r, <float>-1.0), <float>1.0)
+                u += 1
+    return u
+
+
+def project_cells(
+    const isize[::1] use, const float[::1] elev, const float[::1] bounds,
+    const float[::1] az, float shift, float scale, isize wr, isize pr, isize pc,
+    const isize[::1] pad, const isize[::1] canon, const float[::1] r_ext,
+    isize[::1] cell_of, isize[::1] cells, float[::1] rc,
+) -> None:
+    """Cells of a projected scan: beam row from the elevation, azimuth bin, primary points.
+
+    Row ``nb - searchsorted(bounds, elev)`` (nb = len(bounds); numpy's order: NaN after
+    everything), column ``int((az + shift) * scale) mod wr``, cell ``(row + pr) * wp + pc +
+    column``; the last point of a cell is its primary; wrapped padding cells repeat their
+    inner cell; ``rc`` the primaries' ranges.
+
+    Args:
+        use: (U,) intp point of each projected entry. elev: (U,) float32 degrees.
+        bounds: (B,) float32 ascending beam boundaries (degrees). az: (U,) float32 radians.
+        shift: float32 radians. scale: float32 bins per radian. wr, pr, pc: azimuth bins,
+            padding rows, padding columns. pad, canon: see ``_padding_maps``.
+        r_ext: (N + 1,) float32 ranges. cell_of: (N,) intp output (-1 for points not in
+        ``use``). cells: (total,) intp output (N = empty). rc: (total,) float32 output.
+    """
+    cdef isize n = cell_of.shape[0], u, q, lo, hi, mid, nb = bounds.shape[0], col, cell
+    cdef isize wp = wr + 2 * pc, total = cells.shape[0]
+    cdef float e
+    with nogil:
+        for q in range(n):
+            cell_of[q] = -1
+        for q in range(total):
+            cells[q] = n
+        for u in range(use.shape[0]):
+            e = elev[u]
+            if e != e:
+                lo = nb
+            else:
+                # first index whose bound is >= e (searchsorted side="left")
+                lo = 0
+                hi = nb
+                while lo < hi:
+                    mid = (lo + hi) >> 1
+                    if bounds[mid] < e:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+            col = <isize>((az[u] + shift) * scale) % wr
+            if col < 0:
+                col = col + wr
+            cell = (nb - lo + pr) * wp + pc + col
+            q = use[u]
+            cell_of[q] = cell
+            cells[cell] = q
+        for q in range(pad.shape[0]):
+            cells[pad[q]] = cells[canon[pad[q]]]
+        for q in range(total):
+            rc[q] = r_ext[cells[q]]
 
 
 # ---------------------------------------------------------------------------- features
 def point_block(
     const isize[::1] pts, const float[:, :] xyz, const float[::1] rng,
     const float[::1] inten, const float[:, :] nrm, const float[:, :] bm, const u8[::1] nok,
-    float near, float cos_min, float[:, ::1] prim, float[:, ::1] fm, const isize[::1] cols,
+    float near, float cos_min, float[:, ::1] prim, float[:, ::1] mat, const isize[::1] cols,
 ) -> None:
     """Gathers and point-wise features of the rows.
 
     prim rows (each (M,) float32): 0 x, 1 y, 2 z (m), 3 R (m), 4 ``1 + max(I, 0) R²``
     (ln gives log_irr), 5 the cosine whose ln log_rho subtracts (1 where ρ̂ is undefined),
-    6 normal ok (0/1). Written to feature rows ``cols`` of ``fm`` (-1 = not wanted): 0 cos_incidence
-    ``min(|n·l|, 1)`` (0 without normal), 1 rho_defined ``(R > near) * ok``, 2 normal_z
-    ``|n_z| * ok``, 3 normal_ok, 4 sqrt_range ``sqrt(R)``.
+    6 normal ok (0/1). Written to columns ``cols`` of ``mat`` (-1 = not wanted): 0
+    cos_incidence ``min(|n·l|, 1)`` (0 without normal), 1 rho_defined ``(R > near) * ok``, 2
+    normal_z ``|n_z| * ok``, 3 normal_ok, 4 sqrt_range ``sqrt(R)``.
 
     Args:
         pts: (M,) intp point of each row. xyz, nrm, bm: (N, 3) float32 points (m), normals,
             beams, any strides. rng, inten: (N,) float32 metres, reference counts.
         nok: (N,) uint8 normal ok. near: float32 metres. cos_min: float32 cos of the α cap.
-        prim: (7, M) float32 output. fm: (F, M) float32 output (feature-major). cols: (5,) intp.
+        prim: (7, M) float32 output. mat: (M, F) float32 output (row-major). cols: (5,) intp.
     """
     cdef isize m = pts.shape[0], i, p
     cdef isize c_cos = cols[0], c_rho = cols[1], c_nz = cols[2], c_ok = cols[3], c_sr = cols[4]
@@ -319,15 +398,31 @@ def point_block(
             prim[5, i] = v * rho + <float>1.0
             prim[6, i] = ok
             if c_cos >= 0:
-                fm[c_cos, i] = ca
+                mat[i, c_cos] = ca
             if c_rho >= 0:
-                fm[c_rho, i] = rho
+                mat[i, c_rho] = rho
             if c_nz >= 0:
-                fm[c_nz, i] = fabsf(nrm[p, 2]) * ok
+                mat[i, c_nz] = fabsf(nrm[p, 2]) * ok
             if c_ok >= 0:
-                fm[c_ok, i] = ok
+                mat[i, c_ok] = ok
             if c_sr >= 0:
-                fm[c_sr, i] = sqrtf(r)
+                mat[i, c_sr] = sqrtf(r)
+
+
+def log_columns(const float[:, ::1] prim, float[:, ::1] mat, isize c_li, isize c_lr) -> None:
+    """mat[:, c_li] = log_irr = prim[4]; mat[:, c_lr] = log_rho = prim[4] - prim[5] (after
+    numpy replaced prim rows 4 and 5 by their logarithms; -1 = column not wanted).
+
+    Args:
+        prim: (7, M) float32 (see :func:`point_block`). mat: (M, F) float32 output.
+    """
+    cdef isize m = prim.shape[1], i
+    with nogil:
+        for i in range(m):
+            if c_li >= 0:
+                mat[i, c_li] = prim[4, i]
+            if c_lr >= 0:
+                mat[i, c_lr] = prim[4, i] - prim[5, i]
 
 
 cdef inline isize _cell(float v, float ext, float inv, isize side) noexcept nogil:
@@ -338,20 +433,17 @@ cdef inline isize _cell(float v, float ext, float inv, isize side) noexcept nogi
     return side - 1 if i > side - 1 else i
 
 
-def ground_block(
+def ground_cells(
     const float[::1] px, const float[::1] py, const float[::1] z, float ext,
     float inv_f, isize side_f, float inv_c, isize side_c, isize ratio,
     float[::1] lo_f, float[::1] hi_f, float[::1] lo_c, float[::1] hi_c, float[::1] min3,
-    isize[::1] coarse_of, float[:, ::1] fm, const isize[::1] cols,
+    isize[::1] coarse_of, isize[::1] kf, isize[::1] kc,
 ) -> None:
-    """Height features from the lowest / highest z of fine and coarse xy grid cells.
+    """Lowest / highest z of the fine and coarse xy grid cells, and each row's cells.
 
     A point's cell: ``((x + ext) * inv)`` truncated and clipped per axis, flat ``ix * side +
     iy``; coarse cells are the fine ones divided by ``ratio`` when ``ratio > 0``, else
-    computed with ``inv_c``. Feature rows ``cols`` of ``fm`` (-1 = not wanted): 0 height_fine ``sqrt(z -
-    lo_f)``, 1 height_coarse ``sqrt(z - min of the 3 x 3 coarse lo around)``, 2
-    below_top_fine ``sqrt(hi_f - z)``, 3 below_top_coarse ``sqrt(hi_c - z)`` (each max'ed
-    with 0 first).
+    computed with ``inv_c``.
 
     Args:
         px, py, z: (M,) float32 metres. ext: float32 grid half extent (m). inv_f, inv_c:
@@ -359,12 +451,10 @@ def ground_block(
         lo_f, hi_f: (side_f²,) float32 outputs; lo_c, hi_c, min3: (side_c²,) float32 outputs
             (lowest, highest z per cell, +inf / -inf when empty; the 3 x 3 minimum of lo_c).
         coarse_of: (side_f,) intp scratch (fine -> coarse index, a table: no integer
-            division per point).
-        fm: (F, M) float32 output (feature-major). cols: (4,) intp.
+            division per point). kf, kc: (M,) intp outputs, each row's fine and coarse cell.
     """
-    cdef isize m = px.shape[0], i, ix, iy, kf, kc, a, b, aa, bb
-    cdef float zz, v, lo
-    cdef isize c_hf = cols[0], c_hc = cols[1], c_tf = cols[2], c_tc = cols[3]
+    cdef isize m = px.shape[0], i, ix, iy, f, c, a, b, aa, bb
+    cdef float zz, lo
     with nogil:
         for i in range(side_f * side_f):
             lo_f[i] = INFINITY
@@ -379,15 +469,17 @@ def ground_block(
             zz = z[i]
             ix = _cell(px[i], ext, inv_f, side_f)
             iy = _cell(py[i], ext, inv_f, side_f)
-            kf = ix * side_f + iy
-            lo_f[kf] = _min(lo_f[kf], zz)
-            hi_f[kf] = _max(hi_f[kf], zz)
+            f = ix * side_f + iy
+            lo_f[f] = _min(lo_f[f], zz)
+            hi_f[f] = _max(hi_f[f], zz)
             if ratio > 0:
-                kc = coarse_of[ix] * side_c + coarse_of[iy]
+                c = coarse_of[ix] * side_c + coarse_of[iy]
             else:
-                kc = _cell(px[i], ext, inv_c, side_c) * side_c + _cell(py[i], ext, inv_c, side_c)
-            lo_c[kc] = _min(lo_c[kc], zz)
-            hi_c[kc] = _max(hi_c[kc], zz)
+                c = _cell(px[i], ext, inv_c, side_c) * side_c + _cell(py[i], ext, inv_c, side_c)
+            lo_c[c] = _min(lo_c[c], zz)
+            hi_c[c] = _max(hi_c[c], zz)
+            kf[i] = f
+            kc[i] = c
         for a in range(side_c):
             for b in range(side_c):
                 lo = INFINITY
@@ -395,40 +487,88 @@ def ground_block(
                     for bb in range(max(b - 1, 0), min(b + 2, side_c)):
                         lo = _min(lo, lo_c[aa * side_c + bb])
                 min3[a * side_c + b] = lo
+
+
+def ground_features(
+    const float[::1] z, const isize[::1] kf, const isize[::1] kc, const float[::1] lo_f,
+    const float[::1] hi_f, const float[::1] hi_c, const float[::1] min3, float g0,
+    float[:, ::1] mat, const isize[::1] cols,
+) -> None:
+    """Height features of the rows from :func:`ground_cells`' grids.
+
+    Columns ``cols`` of ``mat`` (-1 = not wanted): 0 height_fine ``sqrt(z - lo_f)``, 1
+    height_coarse ``sqrt(z - min of the 3 x 3 coarse lo around)``, 2 below_top_fine ``sqrt(hi_f
+    - z)``, 3 below_top_coarse ``sqrt(hi_c - z)`` (each max'ed with 0 first), 4
+    height_above_sensor_ground ``z - g0``.
+
+    Args:
+        z: (M,) float32 metres. kf, kc: (M,) intp cells. lo_f, hi_f, hi_c, min3: the grids
+            (float32 metres). g0: float32 ground level (m). mat: (M, F) float32 output.
+        cols: (5,) intp.
+    """
+    cdef isize m = z.shape[0], i
+    cdef isize c_hf = cols[0], c_hc = cols[1], c_tf = cols[2], c_tc = cols[3], c_g = cols[4]
+    cdef float zz
+    with nogil:
         for i in range(m):
             zz = z[i]
-            ix = _cell(px[i], ext, inv_f, side_f)
-            iy = _cell(py[i], ext, inv_f, side_f)
-            kf = ix * side_f + iy
-            if ratio > 0:
-                kc = coarse_of[ix] * side_c + coarse_of[iy]
-            else:
-                kc = _cell(px[i], ext, inv_c, side_c) * side_c + _cell(py[i], ext, inv_c, side_c)
             if c_hf >= 0:
-                fm[c_hf, i] = sqrtf(_max0(zz - lo_f[kf]))
+                mat[i, c_hf] = sqrtf(_max0(zz - lo_f[kf[i]]))
             if c_hc >= 0:
-                fm[c_hc, i] = sqrtf(_max0(zz - min3[kc]))
+                mat[i, c_hc] = sqrtf(_max0(zz - min3[kc[i]]))
             if c_tf >= 0:
-                fm[c_tf, i] = sqrtf(_max0(hi_f[kf] - zz))
+                mat[i, c_tf] = sqrtf(_max0(hi_f[kf[i]] - zz))
             if c_tc >= 0:
-                fm[c_tc, i] = sqrtf(_max0(hi_c[kc] - zz))
+                mat[i, c_tc] = sqrtf(_max0(hi_c[kc[i]] - zz))
+            if c_g >= 0:
+                mat[i, c_g] = zz - g0
+
+
+def default_channels(
+    const float[::1] log_irr, const float[::1] z, const isize[::1] rid, float[:, ::1] out
+) -> None:
+    """The window channels 1, log_irr, log_irr², z, z² of every cell (0 without a row).
+
+    Args:
+        log_irr, z: (M,) float32 per row. rid: (total,) intp row of every cell (M = none).
+        out: (5, total) float32 output.
+    """
+    cdef isize m = log_irr.shape[0], total = rid.shape[0], k, r
+    cdef float l, h
+    with nogil:
+        for k in range(total):
+            r = rid[k]
+            if r < m:
+                l = log_irr[r]
+                h = z[r]
+                out[0, k] = 1.0
+                out[1, k] = l
+                out[2, k] = l * l
+                out[3, k] = h
+                out[4, k] = h * h
+            else:
+                out[0, k] = 0.0
+                out[1, k] = 0.0
+                out[2, k] = 0.0
+                out[3, k] = 0.0
+                out[4, k] = 0.0
 
 
 def window_stats(
     const float[:, ::1] s, const isize[::1] rows, float inv_size, float[::1] inv,
-    float[:, ::1] fm, const isize[::1] cols,
+    float[:, ::1] mat, const isize[::1] cols,
 ) -> None:
     """Window statistics of the rows from the window sums of the channels 1, log_irr,
     log_irr², z, z² (rows 0-4 of ``s``).
 
-    ``inv = 1 / max(count, 1)``; feature rows ``cols`` of ``fm`` (-1 = not wanted): 0 win_intensity_mean,
-    1 win_intensity_std ``sqrt(max(E[l²] - E[l]², 0))``, 2 win_z_std ``sqrt(100 sqrt(max(E[z²]
-    - E[z]², 0)))``, 3 win_fill ``count * inv_size``.
+    ``inv = 1 / max(count, 1)``; columns ``cols`` of ``mat`` (-1 = not wanted): 0
+    win_intensity_mean, 1 win_intensity_std ``sqrt(max(E[l²] - E[l]², 0))``, 2 win_z_std
+    ``sqrt(100 sqrt(max(E[z²] - E[z]², 0)))``, 3 win_fill ``count * inv_size``.
 
     Args:
         s: (C >= 5, total) float32 window sums. rows: (M,) intp cells of the rows.
-        inv_size: float32 1 / window cells. inv: (M,) float32 output. fm: (F, M) float32
-            output (feature-major). cols: (4,) intp.
+        inv_size: float32 1 / window cells. inv: (M,) float32 output. mat: (M, F) float32
+            output (row-major). cols: (4,) intp.
     """
     cdef isize i, k
     cdef isize c_m = cols[0], c_s = cols[1], c_z = cols[2], c_f = cols[3]
@@ -441,12 +581,12 @@ def window_stats(
             inv[i] = iv
             mi = s[1, k] * iv
             if c_m >= 0:
-                fm[c_m, i] = mi
+                mat[i, c_m] = mi
             if c_s >= 0:
-                fm[c_s, i] = sqrtf(_max0(s[2, k] * iv - mi * mi))
+                mat[i, c_s] = sqrtf(_max0(s[2, k] * iv - mi * mi))
             if c_z >= 0:
                 mz = s[3, k] * iv
                 v = sqrtf(_max0(s[4, k] * iv - mz * mz))
-                fm[c_z, i] = sqrtf(v * <float>100.0)
+                mat[i, c_z] = sqrtf(v * <float>100.0)
             if c_f >= 0:
-                fm[c_f, i] = cnt * inv_size
+                mat[i, c_f] = cnt * inv_size
