@@ -734,6 +734,7 @@ class PointNeighbourhood:
 def make_neighbourhood(
     xyz: F32, rng: F32, valid: Bool, grid: Grid | None, params: FeatureParams,
     stagger: StaggerCache | None = None, phase: int = 0,
+    shifts: npt.NDArray[np.int64] | None = None,
 ) -> Neighbourhood:
     """Image windows for an organised scan (``grid`` set); otherwise the windows of a
     projection into a range image (``params.unorganised == "projection"``) or KD-tree windows.
@@ -743,10 +744,14 @@ def make_neighbourhood(
         grid: the scan's range-image layout or None. params: feature parameters.
         stagger: shift cache to reuse between scans of one sensor (None: measure).
         phase: column grouping of an image (see :class:`ImageNeighbourhood`).
+        shifts: (H,) destagger shifts already checked for this scan (the normals'): used
+            as they are (no second check, 0.3 ms per OS1-64 scan).
     """
     if grid is not None:
-        cache = stagger if stagger is not None else StaggerCache()
-        return ImageNeighbourhood(grid, rng, valid, params, cache.get(grid, xyz, valid), phase)
+        if shifts is None or shifts.shape != (grid.rows,):
+            cache = stagger if stagger is not None else StaggerCache()
+            shifts = cache.get(grid, xyz, valid)
+        return ImageNeighbourhood(grid, rng, valid, params, shifts, phase)
     if params.unorganised == "projection":
         return ProjectedNeighbourhood(xyz, rng, valid, params, phase)
     if phase:
@@ -804,6 +809,8 @@ class _Physics(Protocol):
     normals: F32
     beams: F32
     normal_ok: Bool
+    #: (H,) destagger shifts the normals used (organised scans), or None.
+    shifts: npt.NDArray[np.int64] | None
 
 
 @functools.lru_cache(maxsize=8)
@@ -901,7 +908,8 @@ def compute_features(
 
     with np.errstate(invalid="ignore"):
         valid = physics.valid & np.isfinite(physics.intensity)
-    nbh = make_neighbourhood(x, physics.rng, valid, grid, params, stagger, phase)
+    nbh = make_neighbourhood(x, physics.rng, valid, grid, params, stagger, phase,
+                             getattr(physics, "shifts", None))
     rows, rid = nbh.row_maps()
     pts = nbh.cells[rows]
     m = rows.size

@@ -244,6 +244,7 @@ class _Physics(Protocol):
     normals: F32
     beams: F32
     normal_ok: npt.NDArray[np.bool_]
+    shifts: npt.NDArray[np.int64] | None
 
 
 class FusedClassifier:

@@ -1251,7 +1251,7 @@ def unorganised_normals(
 
 def estimate_normals(
     scan: Scan, rng: F32, valid: Bool, params: NormalParams,
-    stagger: StaggerCache | None = None,
+    shifts: npt.NDArray[np.int64] | None = None,
 ) -> tuple[F32, Bool]:
     """Normals of a scan in its own point order.
 
@@ -1276,14 +1276,13 @@ def estimate_normals(
     Args:
         scan: the points (``scan.xyz`` (N, 3) float32 metres). rng: (N,) float32 metres.
         valid: (N,) bool, usable returns. params: the profile's normal parameters.
-        stagger: destagger shifts cached between scans of one sensor (organised scans; None
-            measures them on this scan, 0.77 ms against a 0.3 ms check of the cached ones).
+        shifts: (H,) destagger shifts of an organised scan (e.g. from a :class:`StaggerCache`:
+            0.3 ms to check cached ones against 0.77 ms to measure); None measures them.
     Returns:
         normals: (N, 3) float32 unit, oriented towards the sensor; zeros where not ok.
         ok: (N,) bool.
     """
     if scan.grid is not None:
-        shifts = None if stagger is None else stagger.get(scan.grid, scan.xyz, valid)
         return _organised_flat(
             scan.xyz, rng, valid, scan.grid, params.max_range_jump, True, DEFAULT_METHOD, shifts
         )

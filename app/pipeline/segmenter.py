@@ -89,6 +89,8 @@ class ScanFeatures:
     timing_ms: dict[str, float] = field(default_factory=dict)
     grid: Grid | None = None
     alpha_source: str = "model"
+    #: (H,) int64 destagger shifts of an organised scan's normals (reused by the features).
+    shifts: npt.NDArray[np.int64] | None = None
     #: Computes (alpha, reflectivity) when they were not computed up front.
     calibrate: Callable[[ScanFeatures], tuple[F32, F32]] | None = field(default=None, repr=False)
     _calibrated: tuple[F32, F32] | None = field(default=None, repr=False)
@@ -244,7 +246,8 @@ class Segmenter:
         clock.lap("prepare")
 
         # Invalid points' coordinates (NaN, 1e30, ...) are never read by the estimators.
-        normals, normal_ok = estimate_normals(scan, rng, valid, p.normals, self.stagger)
+        shifts = None if scan.grid is None else self.stagger.get(scan.grid, scan.xyz, valid)
+        normals, normal_ok = estimate_normals(scan, rng, valid, p.normals, shifts)
         clock.lap("normals")
 
         selected = valid & normal_ok & (rng > p.near_range_m)
@@ -262,6 +265,7 @@ class Segmenter:
             timing_ms=clock.timing,
             grid=scan.grid,
             alpha_source="geometric" if geometric_alpha else "model",
+            shifts=shifts,
             calibrate=self._calibrate,
         )
         if not geometric_alpha:

@@ -156,7 +156,7 @@ def plain_smooth_normals(
 
 
 def plain_estimate_normals(
-    scan: Scan, rng: F32, valid: np.ndarray, params: NormalParams, stagger: object = None
+    scan: Scan, rng: F32, valid: np.ndarray, params: NormalParams, shifts: object = None
 ) -> tuple[F32, np.ndarray]:
     """Organised scans: destagger into an (H, W) image (shifts measured on this scan: no
     cache), plain normals, back to scan order. Unorganised ring scans: materialise the
