@@ -121,7 +121,8 @@ class SensorProfile(_Frozen):
         ``value * s`` is (within float32 rounding) an integer: raw sensor counts divided by s.
         Returns 1.0 when the values already look raw.
         """
-        finite = intensity[np.isfinite(intensity)]
+        fin = np.isfinite(intensity)
+        finite = intensity if fin.all() else intensity[fin]  # no copy in the common case
         if finite.size == 0 or float(finite.max(initial=0.0)) > 1.0 or finite.min() < 0:
             return 1.0
         nonzero = finite[finite > 0]

@@ -144,9 +144,10 @@ def beam_directions(xyz: F32, rng: F32) -> F32:
 class PreparedPoints:
     """Per-point quantities of a scan before any neighbourhood (all (N,) unless noted).
 
-    rng: float32 metres. intensity: float32 ``intensity * scale``. finite: bool, range and
-    scaled intensity finite. valid: bool, finite, within the profile's range limits and
-    intensity >= 0. beams: (N, 3) float32 unit beam vectors ``xyz / R``, zeros where not valid.
+    rng: float32 metres. intensity: float32 ``intensity * scale``, NaN where not finite.
+    finite: bool, range and scaled intensity finite. valid: bool, finite, within the profile's
+    range limits and intensity >= 0. beams: (N, 3) float32 unit beam vectors ``xyz / R``,
+    zeros where not valid.
     """
 
     rng: F32
@@ -161,9 +162,10 @@ def prepare_points(
 ) -> PreparedPoints:
     """Range, scaled intensity, validity and beam vector of every point in one compiled pass.
 
-    The same bits as :func:`ranges`, ``intensity * float32(scale)``, the float32 range
-    comparisons and :func:`beam_directions` of the zeroed invalid points (measured 0.35 ms
-    against 5.2 ms of numpy passes and copies on the 131,072-point scan).
+    The same bits as :func:`ranges`, ``intensity * float32(scale)`` (NaN where the point is not
+    finite), the float32 range comparisons and :func:`beam_directions` of the zeroed invalid
+    points (measured 0.8 ms against 5.2 ms of numpy passes and copies on the 131,072-point
+    scan).
 
     Args:
         xyz: (N, 3) float32 metres, any strides. intensity: (N,) float32, any stride.

@@ -251,7 +251,6 @@ class Segmenter:
         clock.lap("normals")
 
         selected = valid & normal_ok & (rng > p.near_range_m)
-        intensity = np.where(finite, intensity, np.nan).astype(np.float32, copy=False)
         feats = ScanFeatures(
             intensity=intensity,
             rng=rng,

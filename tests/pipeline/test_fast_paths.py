@@ -71,6 +71,7 @@ def plain_prepare(
         valid = finite & (rng >= min_range_m) & (rng <= max_range_m) & (inten >= 0)
     safe_xyz = np.where(valid[:, None], xyz, np.float32(0.0)).astype(np.float32)
     beams = plain_beams(safe_xyz, np.where(valid, rng, np.float32(0.0)))
+    inten = np.where(finite, inten, np.float32(np.nan)).astype(np.float32)
     return PreparedPoints(rng, inten, finite, valid, beams)
 
 

@@ -6,7 +6,7 @@ outputs are the same bits as ``app.pipeline.geometry.ranges`` / ``beam_direction
 masks the segmenter used to build with numpy (tests compare them).
 """
 
-from libc.math cimport acosf, fabsf, isfinite, sqrtf
+from libc.math cimport NAN, acosf, fabsf, isfinite, sqrtf
 
 ctypedef unsigned char u8
 ctypedef Py_ssize_t isize
@@ -24,7 +24,7 @@ def prepare_points(
         intensity: (N,) float32 as received, any stride. scale: factor to the profile's units.
         min_range, max_range: the profile's usable range, metres (compared in float32).
         rng: (N,) float32 output, ``sqrt((x² + y²) + z²)``.
-        inten: (N,) float32 output, ``intensity * scale``.
+        inten: (N,) float32 output, ``intensity * scale``; NaN where not ``finite``.
         finite: (N,) uint8 output, range and scaled intensity finite.
         valid: (N,) uint8 output, finite, ``min_range <= R <= max_range`` and intensity >= 0.
         beams: (N, 3) float32 output, ``xyz / R`` for valid points with R > 0, else 0.
@@ -40,8 +40,8 @@ def prepare_points(
             r = sqrtf((x * x + y * y) + z * z)
             i = intensity[p] * scale
             rng[p] = r
-            inten[p] = i
             fin = isfinite(r) and isfinite(i)
+            inten[p] = i if fin else <float>NAN
             ok = fin and r >= min_range and r <= max_range and i >= <float>0.0
             finite[p] = fin
             valid[p] = ok
