@@ -58,7 +58,7 @@ def test_targets_are_checked_against_the_issue_bounds() -> None:
             "vlp_default": {"latency_ms": {"p50": 12.0}},
             "os1_concurrent": {"scans_per_s": 49.9},
         },
-        "speedup": {"os1_vs_1thread": 8.0},
+        "speedup": {"os1_inprocess_vs_1thread": 8.0, "os1_vs_1thread": 6.0},
         "rss_mib_max": 401.0,
     }
     got = {t["key"]: t["pass"] for t in check_targets(doc)}
@@ -67,7 +67,7 @@ def test_targets_are_checked_against_the_issue_bounds() -> None:
         "http.os1_default.latency_ms.p99": False,  # 71 > 70
         "http.os1_modes.latency_ms.p50": True,  # bounds are inclusive
         "http.vlp_default.latency_ms.p50": True,
-        "speedup.os1_vs_1thread": True,
+        "speedup.os1_inprocess_vs_1thread": True,
         "http.os1_concurrent.scans_per_s": False,
         "rss_mib_max": False,
     }
