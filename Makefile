@@ -11,7 +11,7 @@ PORT   ?= 8000
 SYSTEM_LIBS := libusb-1.0-0 libgl1 libgomp1 libegl1
 TEST_SYSTEM_PKGS := chromium fonts-dejavu-core
 
-.PHONY: bootstrap system-deps test-system-deps venv install install-test serve test lint typecheck \
+.PHONY: bootstrap system-deps build-deps apt-packages test-system-deps venv install install-test serve test lint typecheck \
         model-store bench soak clean docker-build docker-check
 
 # Installs the Debian packages named in $(1) that are missing (root or sudo).
@@ -28,6 +28,17 @@ endef
 
 system-deps:
 	$(call apt_install,$(SYSTEM_LIBS))
+
+# The install compiles the Cython kernels (app/pipeline/kernels): a C compiler and the Python
+# headers, installed from Debian only when missing (a pyenv or python.org Python has its own
+# headers; Debian's python3 needs python3-dev).
+build-deps:
+	@command -v gcc >/dev/null 2>&1 || $(MAKE) --no-print-directory apt-packages PKGS="gcc libc6-dev"
+	@$(PYTHON) -c "import os, sys, sysconfig; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h')))" \
+	  || $(MAKE) --no-print-directory apt-packages PKGS="python3-dev"
+
+apt-packages:
+	$(call apt_install,$(PKGS))
 
 # The viewer's browser test drives Debian's Chromium (no browser download at test time).
 test-system-deps: system-deps
@@ -49,8 +60,8 @@ $(VENV)/.installed-test: pyproject.toml setup.py $(KERNEL_SOURCES) | $(VENV)/bin
 	touch $@ $(VENV)/.installed
 
 venv: $(VENV)/bin/activate
-install: system-deps $(VENV)/.installed
-install-test: test-system-deps $(VENV)/.installed-test
+install: system-deps build-deps $(VENV)/.installed
+install-test: test-system-deps build-deps $(VENV)/.installed-test
 bootstrap: install-test
 
 serve: install
