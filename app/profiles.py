@@ -53,6 +53,60 @@ class NormalParams(_Frozen):
     max_nn: int = Field(16, ge=3)
 
 
+class EgoBox(_Frozen):
+    """The axis-aligned box (sensor frame, metres) holding the vehicle's own returns.
+
+    A sensor sees parts of the vehicle it is mounted on (body, rack, mast) in every scan; no
+    scene class describes them (RELLIS-3D labels them void), and left to the classifiers they
+    come out as whatever their intensity resembles (on RELLIS: "person"). Returns inside the
+    box get label 0.
+    """
+
+    x: tuple[float, float]
+    y: tuple[float, float]
+    z: tuple[float, float]
+
+    @model_validator(mode="after")
+    def _check(self) -> EgoBox:
+        for axis, (lo, hi) in (("x", self.x), ("y", self.y), ("z", self.z)):
+            if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+                raise ValueError(f"ego box {axis} must be finite with min < max, got {(lo, hi)}")
+        return self
+
+    @classmethod
+    def parse(cls, text: str) -> EgoBox:
+        """From ``"x_min,x_max,y_min,y_max,z_min,z_max"`` (metres); ValueError if malformed."""
+        parts = [p.strip() for p in text.split(",")]
+        if len(parts) != 6:
+            raise ValueError(f"an ego box needs 6 comma-separated numbers, got {len(parts)}")
+        try:
+            v = [float(p) for p in parts]
+        except ValueError as exc:
+            raise ValueError("an ego box needs 6 numbers (metres)") from exc
+        return cls(x=(v[0], v[1]), y=(v[2], v[3]), z=(v[4], v[5]))
+
+    def contains(
+        self, xyz: npt.NDArray[np.float32], rng: npt.NDArray[np.float32]
+    ) -> npt.NDArray[np.intp]:
+        """Indices of the points inside the box.
+
+        Args:
+            xyz: (N, 3) float32 metres (any values: NaN is never inside).
+            rng: (N,) float32 metres, the points' ranges (a cheap pre-filter: only points
+                closer than the box's farthest corner are tested).
+        Returns:
+            (K,) intp point indices, ascending.
+        """
+        far = float(np.sqrt(sum(max(lo * lo, hi * hi) for lo, hi in (self.x, self.y, self.z))))
+        with np.errstate(invalid="ignore"):
+            near = np.flatnonzero(rng <= np.float32(far))
+        p = xyz[near]
+        inside = np.ones(near.size, dtype=np.bool_)
+        for k, (lo, hi) in enumerate((self.x, self.y, self.z)):
+            inside &= (p[:, k] >= lo) & (p[:, k] <= hi)
+        return near[inside]
+
+
 class QModel(_Frozen):
     """Velodyne-to-Ouster intensity conversion ``I_ouster = Q(r) * I_velodyne``.
 
@@ -107,6 +161,8 @@ class SensorProfile(_Frozen):
     #: Profile whose calibrated-intensity scale this one maps onto (Velodyne -> Ouster).
     reference_profile: str | None = None
     classifier: Literal["modes", "fused"] = "modes"
+    #: Returns from the vehicle itself, labelled 0 (None: no such region).
+    ego_box: EgoBox | None = None
 
     @model_validator(mode="after")
     def _check_ranges(self) -> SensorProfile:
@@ -164,6 +220,9 @@ def builtin_profiles() -> dict[str, SensorProfile]:
             GridSpec(rows=64, cols=512, order="column-major"),
         ),
         normals=NormalParams(max_range_jump=0.25, radius_m=0.5, max_nn=16),
+        # The RELLIS-3D vehicle seen by its OS1-64: every return of 000001 in this box is
+        # labelled void (16,774 of them, 0.8-2.4 m from the sensor) and no labelled return is.
+        ego_box=EgoBox(x=(0.6, 2.1), y=(-1.99, 0.6), z=(-0.7, 0.6)),
     )
     velodyne = SensorProfile(
         name="velodyne-vlp32c",
@@ -177,5 +236,9 @@ def builtin_profiles() -> dict[str, SensorProfile]:
         grids=(),
         normals=NormalParams(max_range_jump=0.25, radius_m=0.8, max_nn=16),
         reference_profile="ouster-os1-64",
+        # The same vehicle seen by its VLP-32C (no ground truth of its own): the box around
+        # the returns of vel000104 within 2.1 m of the sensor (8,849 of them, above the
+        # ground), mostly the vehicle behind the sensor and the mount under it.
+        ego_box=EgoBox(x=(-1.95, 0.5), y=(-0.75, 1.65), z=(-0.9, 0.6)),
     )
     return {p.name: p for p in (ouster, velodyne)}

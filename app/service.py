@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -25,7 +25,7 @@ from app.pipeline.segmenter import (
     Segmenter,
     SegmentResult,
 )
-from app.profiles import SensorProfile
+from app.profiles import EgoBox, SensorProfile
 from app.registry import ProfileRegistry
 from app.scan import Scan
 from app.store import ModelStore, parse_version
@@ -95,9 +95,11 @@ class LidarSegService:
 
     # ------------------------------------------------------------- segmenting
     def segment(
-        self, scan: Scan, *, sensor: str | None, intensity_scale: float | None
+        self, scan: Scan, *, sensor: str | None, intensity_scale: float | None,
+        ego_box: EgoBox | Literal["profile"] | None = "profile",
     ) -> tuple[SegmentResult, RoutingDecision]:
-        """Label ``scan`` with the named profile, or the one :func:`route` picks."""
+        """Label ``scan`` with the named profile, or the one :func:`route` picks; ``ego_box``
+        as in :meth:`Segmenter.segment`."""
         if len(scan) > self.settings.max_points:
             raise PayloadTooLarge(
                 f"the scan has {len(scan)} points; the limit is {self.settings.max_points}"
@@ -113,7 +115,7 @@ class LidarSegService:
             decision = RoutingDecision(sensor, "explicit")
         seg = self.registry.get(decision.profile)
         scan = mask_impossible_intensity(scan, intensity_limit(seg.profile, intensity_scale))
-        return seg.segment(scan, intensity_scale=intensity_scale), decision
+        return seg.segment(scan, intensity_scale=intensity_scale, ego_box=ego_box), decision
 
     # ------------------------------------------------------------- inspection
     def profiles_summary(self) -> list[dict[str, Any]]:

@@ -36,7 +36,7 @@ from app.pipeline.geometry import (
     prepare_points,
     take_rows,
 )
-from app.profiles import CLASS_NAMES, QModel, SensorProfile
+from app.profiles import CLASS_NAMES, EgoBox, QModel, SensorProfile
 from app.scan import Grid, Scan
 
 F32 = npt.NDArray[np.float32]
@@ -301,11 +301,15 @@ class Segmenter:
     def segment(
         self, scan: Scan, *, intensity_scale: float | None = None,
         classifier: ClassifierKind | None = None,
+        ego_box: EgoBox | Literal["profile"] | None = "profile",
     ) -> SegmentResult:
         """One label per input point (RELLIS ids; 0 where no label can be given).
 
         ``classifier`` overrides the profile's choice (``"modes"``: the paper's mode table,
         points beyond the near range only; ``"fused"``: every point with a return).
+        ``ego_box``: the region of the vehicle's own returns, labelled 0 (``"profile"``: the
+        profile's; None: none). It masks the labels only: the features and every fitted
+        model see the same scan either way.
         """
         kind = self.classifier_kind if classifier is None else classifier
         if kind == "fused":
@@ -322,11 +326,16 @@ class Segmenter:
             assert self.fused is not None
             labels, timing = self.fused.predict(scan.xyz, feats, feats.grid)
             feats.timing_ms.update(timing)
-            return SegmentResult(labels, feats, self.profile.name, self.version)
-        assert self.classifier is not None
-        t = time.perf_counter()
-        labels = np.zeros(len(scan), dtype=np.uint32)
-        idx = np.flatnonzero(feats.selected)
-        labels[idx] = self.classifier.predict(feats.reflectivity[idx])
-        feats.timing_ms["classify"] = (time.perf_counter() - t) * 1e3
+        else:
+            assert self.classifier is not None
+            t = time.perf_counter()
+            labels = np.zeros(len(scan), dtype=np.uint32)
+            idx = np.flatnonzero(feats.selected)
+            labels[idx] = self.classifier.predict(feats.reflectivity[idx])
+            feats.timing_ms["classify"] = (time.perf_counter() - t) * 1e3
+        box = self.profile.ego_box if isinstance(ego_box, str) else ego_box
+        if box is not None:
+            t = time.perf_counter()
+            labels[box.contains(scan.xyz, feats.rng)] = 0
+            feats.timing_ms["ego"] = (time.perf_counter() - t) * 1e3
         return SegmentResult(labels, feats, self.profile.name, self.version)

@@ -16,6 +16,7 @@ from app.config import Settings
 from app.formats import MEDIA_TYPES, encode_scan
 from app.main import create_app
 from app.pipeline.segmenter import SegmentResult
+from app.profiles import EgoBox
 from app.scan import Scan
 from app.service import LidarSegService
 from tests.api.helpers import OUSTER, VELODYNE, assert_error, kitti_bytes, make_settings
@@ -168,6 +169,35 @@ def test_explicit_intensity_scale_is_applied(
     assert resp.status_code == 200, resp.text
     assert resp.headers["X-Intensity-Scale"] == "0.5"
     np.testing.assert_array_equal(labels_of(resp), expected(reference, sim.scan, scale=0.5).labels)
+
+
+def test_ego_box_parameter_overrides_the_profile_box(
+    client: TestClient, reference: LidarSegService, sim: SimulatedScan
+) -> None:
+    body = kitti_bytes(sim.scan)
+    seg = reference.registry.get(OUSTER)
+    free = seg.segment(sim.scan, ego_box=None).labels
+    box = EgoBox(x=(8.0, 12.0), y=(-3.0, 3.0), z=(-5.0, 5.0))
+    resp = post(client, body, sensor=OUSTER, ego_box="8,12,-3,3,-5,5")
+    assert resp.status_code == 200, resp.text
+    got = labels_of(resp)
+    inside = box.contains(sim.scan.xyz, np.linalg.norm(sim.scan.xyz, axis=1).astype(np.float32))
+    assert inside.size > 100 and np.count_nonzero(free[inside]) > 100
+    assert not got[inside].any()
+    np.testing.assert_array_equal(np.delete(got, inside), np.delete(free, inside))
+    resp = post(client, body, sensor=OUSTER, ego_box="none")
+    np.testing.assert_array_equal(labels_of(resp), free)
+    resp = post(client, body, sensor=OUSTER)  # the profile's box
+    np.testing.assert_array_equal(labels_of(resp), expected(reference, sim.scan).labels)
+
+
+@pytest.mark.parametrize("value", ["", "1,2,3", "a,b,c,d,e,f", "2,1,0,1,0,1", "0,inf,0,1,0,1",
+                                   "0,1,0,1,0,1,5", "nan,1,0,1,0,1"])
+def test_invalid_ego_box_is_422_naming_the_parameter(
+    client: TestClient, sim: SimulatedScan, value: str
+) -> None:
+    resp = post(client, kitti_bytes(sim.scan), sensor=OUSTER, ego_box=value)
+    assert_error(resp, 422, contains="ego_box")
 
 
 @pytest.mark.parametrize("value", ["0", "-1", "abc", "nan", "inf", ""])

@@ -9,8 +9,10 @@ from app.errors import InvalidParameter
 from app.pipeline.alpha import GeometricAlpha
 from app.pipeline.classify import ModeClassifier, ModeTable
 from app.pipeline.segmenter import Segmenter
-from app.profiles import PAPER_CLASSES, QModel, builtin_profiles
+from app.profiles import PAPER_CLASSES, EgoBox, QModel, builtin_profiles
 from app.scan import Scan
+from app.store import ModelStore
+from tests.conftest import RELLIS_OS1_LABELS, RELLIS_OS1_SCAN, REPO, require
 from tests.simulator import SimulatedScan, default_scene, simulate, unorganised
 
 GAIN = 4.0e4  # raw counts at 1 m for rho = 1: puts intensities in the hundreds at 5-20 m
@@ -142,3 +144,40 @@ def test_velodyne_q_conversion_maps_onto_the_reference_scale(sim: SimulatedScan)
     np.testing.assert_allclose(res.features.intensity[hit], raw[hit], rtol=1e-5, atol=1e-3)
     sel = res.features.selected & (uno.alpha < np.deg2rad(60))
     assert np.mean(res.labels[sel] == uno.labels[sel]) > 0.9
+
+
+def test_ego_box_labels_its_points_zero_and_leaves_the_rest(
+    sim: SimulatedScan, segmenter: Segmenter
+) -> None:
+    free = segmenter.segment(sim.scan, ego_box=None)
+    # a box around some labelled points of the simulated scene (8-12 m ahead)
+    box = EgoBox(x=(8.0, 12.0), y=(-3.0, 3.0), z=(-5.0, 5.0))
+    boxed = segmenter.segment(sim.scan, ego_box=box)
+    inside = box.contains(sim.scan.xyz, free.features.rng)
+    assert np.count_nonzero(free.labels[inside]) > 100
+    assert not boxed.labels[inside].any()
+    rest = np.ones(len(sim.scan), dtype=bool)
+    rest[inside] = False
+    np.testing.assert_array_equal(boxed.labels[rest], free.labels[rest])
+    # the profile's own box (the RELLIS vehicle) holds none of the simulated scene
+    np.testing.assert_array_equal(segmenter.segment(sim.scan).labels, free.labels)
+
+
+@pytest.mark.data
+def test_the_shipped_ego_box_holds_exactly_the_void_vehicle_returns_of_rellis() -> None:
+    require(RELLIS_OS1_SCAN, RELLIS_OS1_LABELS)
+    store = ModelStore(REPO / "model_store")
+    version = store.active_version("ouster-os1-64")
+    if version is None:
+        pytest.skip("the repository model store is not built (make model-store)")
+    seg = Segmenter.from_files(store.verify("ouster-os1-64", version), version=version)
+    rows = np.fromfile(RELLIS_OS1_SCAN, "<f4").reshape(-1, 4)
+    truth = np.fromfile(RELLIS_OS1_LABELS, "<u4") & 0xFFFF
+    scan = Scan(rows[:, :3], rows[:, 3])
+    boxed, free = seg.segment(scan), seg.segment(scan, ego_box=None)
+    changed = boxed.labels != free.labels
+    assert seg.profile.ego_box is not None
+    # every return the box silences is void in the ground truth (the vehicle itself)...
+    assert changed.sum() > 15000 and (truth[changed] == 0).all() and not boxed.labels[changed].any()
+    # ...and without it they would all be called a class (the fused path labels every return)
+    assert (free.labels[changed] != 0).all()

@@ -11,7 +11,7 @@ import io
 import json
 import time
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Query, Request, Response
@@ -20,9 +20,11 @@ from starlette.concurrency import run_in_threadpool
 from app.api.deps import ServiceDep
 from app.api.metrics import POINTS, observe_stages, request_state
 from app.api.schemas import SCAN_REQUEST_BODY, SegmentJSON, error_responses
+from app.errors import InvalidParameter
 from app.formats import decode_scan, format_for_media_type
 from app.pipeline.routing import RoutingDecision
 from app.pipeline.segmenter import SegmentResult
+from app.profiles import EgoBox
 from app.service import LidarSegService
 
 router = APIRouter(tags=["segment"])
@@ -114,6 +116,7 @@ def _run(
     intensity_scale: float | None,
     response_type: str,
     xyz: bool = False,
+    ego_box: EgoBox | Literal["profile"] | None = "profile",
 ) -> _Encoded:
     """Decode, segment and encode one scan (CPU work: runs in the threadpool)."""
     t0 = time.perf_counter()
@@ -121,7 +124,8 @@ def _run(
         body, media_type, fields=fields, max_points=service.settings.max_points
     )
     t1 = time.perf_counter()
-    result, decision = service.segment(scan, sensor=sensor, intensity_scale=intensity_scale)
+    result, decision = service.segment(scan, sensor=sensor, intensity_scale=intensity_scale,
+                                       ego_box=ego_box)
     if response_type == NPY:
         _ = result.features.reflectivity  # α and ρ̂ of the fused path are computed on demand
     t2 = time.perf_counter()
@@ -145,6 +149,22 @@ def _run(
         content = labels.tobytes()
     timing["encode"] = (time.perf_counter() - t2) * 1e3
     return _Encoded(content, response_type, result, decision, timing)
+
+
+def parse_ego_box(text: str | None) -> EgoBox | Literal["profile"] | None:
+    """The ``ego_box`` query value: omitted -> the profile's box, ``none`` -> no box, else six
+    numbers; InvalidParameter (422) naming the expected form otherwise."""
+    if text is None:
+        return "profile"
+    if text.strip().lower() == "none":
+        return None
+    try:
+        return EgoBox.parse(text)
+    except ValueError as exc:  # pydantic's ValidationError included (min >= max, inf, NaN)
+        raise InvalidParameter(
+            "ego_box must be 'none' or six finite numbers x_min,x_max,y_min,y_max,z_min,z_max "
+            "(metres, sensor frame) with min < max on every axis"
+        ) from exc
 
 
 def _format_scale(scale: float) -> str:
@@ -188,9 +208,16 @@ async def segment(
         bool,
         Query(description="with Accept: application/x-npy, also return the decoded x, y, z"),
     ] = False,
+    ego_box: Annotated[
+        str | None,
+        Query(description="the vehicle's own returns, labelled 0: x_min,x_max,y_min,y_max,"
+                          "z_min,z_max in metres (sensor frame), or 'none'; omitted: the "
+                          "profile's box"),
+    ] = None,
 ) -> Response:
     media_type = scan_media_type(request.headers.get("content-type"))
     response_type = negotiate(request.headers.get("accept"))
+    box = parse_ego_box(ego_box)  # before the body is read: a bad value costs no upload
     body = await request.body()
     out = await run_in_threadpool(
         _run,
@@ -202,6 +229,7 @@ async def segment(
         intensity_scale=intensity_scale,
         response_type=response_type,
         xyz=xyz,
+        ego_box=box,
     )
     result = out.result
     n = int(result.labels.shape[0])

@@ -1,0 +1,47 @@
+"""Sensor profile data: the ego box (validation, parsing, which points it holds)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from app.profiles import EgoBox, SensorProfile, builtin_profiles
+
+
+def test_ego_box_parses_and_validates() -> None:
+    box = EgoBox.parse(" 0.5, 2 ,-1,1, -0.5,0.5")
+    assert box == EgoBox(x=(0.5, 2.0), y=(-1.0, 1.0), z=(-0.5, 0.5))
+    for bad in ("1,2,3", "1,2,3,4,5,x", "2,1,0,1,0,1", "0,1,0,1,0,0", "0,inf,0,1,0,1",
+                "0,nan,0,1,0,1", ""):
+        with pytest.raises(ValueError):
+            EgoBox.parse(bad)
+    with pytest.raises(ValidationError):
+        EgoBox(x=(1.0, 0.0), y=(0.0, 1.0), z=(0.0, 1.0))
+
+
+def test_ego_box_contains_exactly_the_points_inside() -> None:
+    box = EgoBox(x=(0.5, 2.0), y=(-1.0, 1.0), z=(-0.5, 0.5))
+    g = np.random.default_rng(0)
+    xyz = g.uniform(-3, 3, size=(20000, 3)).astype(np.float32)
+    xyz[:50] = np.nan
+    xyz[50:60] = [1.0, 0.0, 0.0]  # inside
+    xyz[60:70] = [2.0, 1.0, 0.5]  # on the corner: inside (closed box)
+    rng = np.linalg.norm(xyz, axis=1).astype(np.float32)
+    got = box.contains(xyz, rng)
+    with np.errstate(invalid="ignore"):
+        want = np.flatnonzero((xyz[:, 0] >= 0.5) & (xyz[:, 0] <= 2.0) & (xyz[:, 1] >= -1)
+                              & (xyz[:, 1] <= 1) & (xyz[:, 2] >= -0.5) & (xyz[:, 2] <= 0.5))
+    np.testing.assert_array_equal(got, want)
+    assert {50, 65} <= set(got.tolist()) and not set(range(50)) & set(got.tolist())
+
+
+def test_builtin_profiles_carry_their_vehicle_box_and_round_trip() -> None:
+    for prof in builtin_profiles().values():
+        assert prof.ego_box is not None
+        again = SensorProfile.model_validate_json(prof.model_dump_json())
+        assert again == prof
+    # a profile.json without the field (older versions) has no box
+    d = builtin_profiles()["ouster-os1-64"].model_dump()
+    del d["ego_box"]
+    assert SensorProfile.model_validate(d).ego_box is None
