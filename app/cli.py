@@ -33,6 +33,7 @@ from app.errors import (
     LidarSegError,
     is_client_error,
 )
+from app.profiles import EgoBox
 
 SCAN_EXTENSIONS = (".bin", ".npy", ".ply", ".pcd")
 
@@ -99,6 +100,8 @@ class _Segmenter:
     def __init__(self, args: argparse.Namespace) -> None:
         self.sensor = args.sensor
         self.intensity_scale = args.intensity_scale
+        self.ego_box_text: str | None = args.ego_box
+        self.ego_box = EgoBox.from_option(args.ego_box)  # a bad value fails before any scan
         self.fields = args.fields.split(",") if args.fields else None
         self.client: Any = None
         self.svc: Any = None
@@ -121,7 +124,7 @@ class _Segmenter:
             try:
                 resp = self.client.segment_file(
                     path, sensor=self.sensor, intensity_scale=self.intensity_scale,
-                    fields=self.fields,
+                    fields=self.fields, ego_box=self.ego_box_text,
                 )
             except LidarSegHTTPError as exc:
                 raise _client_error(exc) from exc
@@ -133,7 +136,7 @@ class _Segmenter:
 
         scan = read_scan(path, fields=self.fields)
         result, _ = self.svc.segment(scan, sensor=self.sensor,
-                                     intensity_scale=self.intensity_scale)
+                                     intensity_scale=self.intensity_scale, ego_box=self.ego_box)
         out: np.ndarray = result.labels
         return out
 
@@ -560,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for the server's answer per scan (with --url)")
     s.add_argument("--intensity-scale", type=float, default=None)
     s.add_argument("--fields", help="row layout of .bin files, e.g. x,y,z,intensity,ring")
+    s.add_argument("--ego-box", default=None,
+                   help="the vehicle's own returns, labelled 0: x_min,x_max,y_min,y_max,z_min,"
+                   "z_max in metres (sensor frame), or 'none' (default: the profile's box)")
     s.set_defaults(func=cmd_segment)
 
     s = sub.add_parser("eval", help="per-class IoU against labels (paper protocol)")

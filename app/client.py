@@ -177,10 +177,13 @@ class _Api:
         intensity_scale: float | None,
         fields: Sequence[str] | None,
         features: bool,
+        ego_box: str | None = None,
     ) -> _Call[SegmentResponse]:
         params: dict[str, str] = {}
         if sensor is not None:
             params["sensor"] = sensor
+        if ego_box is not None:
+            params["ego_box"] = ego_box
         if intensity_scale is not None:
             params["intensity_scale"] = repr(float(intensity_scale))
         if fields is not None:
@@ -278,11 +281,14 @@ class LidarSegClient:
         intensity_scale: float | None = None,
         fields: Sequence[str] | None = None,
         features: bool = False,
+        ego_box: str | None = None,
     ) -> SegmentResponse:
-        """Segment a Scan, raw body bytes or an (N, >=4) float array (see ``SegmentResponse``)."""
+        """Segment a Scan, raw body bytes or an (N, >=4) float array (see ``SegmentResponse``);
+        ``ego_box``: ``"none"`` or ``"x_min,x_max,y_min,y_max,z_min,z_max"`` (metres), None:
+        the profile's box."""
         return self._send(self._api.segment(
             scan, sensor=sensor, media_type=media_type, intensity_scale=intensity_scale,
-            fields=fields, features=features))
+            fields=fields, features=features, ego_box=ego_box))
 
     def segment_file(
         self,
@@ -292,11 +298,13 @@ class LidarSegClient:
         intensity_scale: float | None = None,
         fields: Sequence[str] | None = None,
         features: bool = False,
+        ego_box: str | None = None,
     ) -> SegmentResponse:
         """Segment a scan file (``.bin``, ``.npy``, ``.ply``, ``.pcd``, type by extension)."""
         return self.segment(Path(path).read_bytes(), sensor=sensor,
                             media_type=media_type_for_path(path),
-                            intensity_scale=intensity_scale, fields=fields, features=features)
+                            intensity_scale=intensity_scale, fields=fields, features=features,
+                            ego_box=ego_box)
 
     def profiles(self) -> list[dict[str, Any]]:
         return self._send(self._api.profiles())
@@ -369,10 +377,11 @@ class AsyncLidarSegClient:
         intensity_scale: float | None = None,
         fields: Sequence[str] | None = None,
         features: bool = False,
+        ego_box: str | None = None,
     ) -> SegmentResponse:
         return await self._send(self._api.segment(
             scan, sensor=sensor, media_type=media_type, intensity_scale=intensity_scale,
-            fields=fields, features=features))
+            fields=fields, features=features, ego_box=ego_box))
 
     async def segment_file(
         self,
@@ -382,11 +391,12 @@ class AsyncLidarSegClient:
         intensity_scale: float | None = None,
         fields: Sequence[str] | None = None,
         features: bool = False,
+        ego_box: str | None = None,
     ) -> SegmentResponse:
         return await self.segment(Path(path).read_bytes(), sensor=sensor,
                                   media_type=media_type_for_path(path),
                                   intensity_scale=intensity_scale, fields=fields,
-                                  features=features)
+                                  features=features, ego_box=ego_box)
 
     async def profiles(self) -> list[dict[str, Any]]:
         return await self._send(self._api.profiles())

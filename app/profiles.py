@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from app.errors import InvalidParameter
 from app.scan import Grid, GridOrder
 
 #: RELLIS-3D semantic ids of the paper's five classes, in the paper's order.
@@ -84,6 +85,23 @@ class EgoBox(_Frozen):
         except ValueError as exc:
             raise ValueError("an ego box needs 6 numbers (metres)") from exc
         return cls(x=(v[0], v[1]), y=(v[2], v[3]), z=(v[4], v[5]))
+
+    @classmethod
+    def from_option(cls, text: str | None) -> EgoBox | Literal["profile"] | None:
+        """A user's ``ego_box`` option (HTTP query, CLI flag): omitted -> ``"profile"`` (the
+        profile's box), ``none`` -> no box, else six numbers (see :meth:`parse`);
+        InvalidParameter naming the expected form otherwise."""
+        if text is None:
+            return "profile"
+        if text.strip().lower() == "none":
+            return None
+        try:
+            return cls.parse(text)
+        except ValueError as exc:  # pydantic's ValidationError included (min >= max, inf, NaN)
+            raise InvalidParameter(
+                "ego_box must be 'none' or six finite numbers x_min,x_max,y_min,y_max,z_min,"
+                "z_max (metres, sensor frame) with min < max on every axis"
+            ) from exc
 
     def contains(
         self, xyz: npt.NDArray[np.float32], rng: npt.NDArray[np.float32]

@@ -227,3 +227,24 @@ def test_transfer_labels_on_the_real_pair(tmp_path: Path) -> None:
     # neighbour is void stay 0 as well, so a bit over half of the scan gets a class
     assert 0.5 < np.mean(labels != 0) < 0.95
     assert set(np.unique(labels)) >= {3, 4, 19}
+
+
+def test_segment_ego_box_option_masks_the_box_and_refuses_bad_values(
+    store: Path, scan_files: tuple[Path, Path], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    scan, _ = scan_files
+    base = ["segment", str(scan), "--sensor", "ouster-os1-64", "--store", str(store)]
+    free, boxed = tmp_path / "free.label", tmp_path / "boxed.label"
+    assert main([*base, "--out", str(free), "--ego-box", "none"]) == 0
+    assert main([*base, "--out", str(boxed), "--ego-box", "8,12,-3,3,-5,5"]) == 0
+    a, b = read_labels(free), read_labels(boxed)
+    xyz = np.fromfile(scan, "<f4").reshape(-1, 4)[:, :3]
+    inside = ((xyz[:, 0] >= 8) & (xyz[:, 0] <= 12) & (np.abs(xyz[:, 1]) <= 3)
+              & (np.abs(xyz[:, 2]) <= 5))
+    assert np.count_nonzero(a[inside]) > 50 and not b[inside].any()
+    np.testing.assert_array_equal(a[~inside], b[~inside])
+    capsys.readouterr()
+    assert main([*base, "--out", str(boxed), "--ego-box", "1,2,3"]) == 2
+    err = capsys.readouterr().err
+    assert "ego_box" in err and "Traceback" not in err

@@ -50,6 +50,15 @@ def test_segment_file_by_extension(api: LidarSegClient, sim: SimulatedScan, tmp_
     np.testing.assert_array_equal(r.labels, api.segment(sim.scan, sensor=OUSTER).labels)
 
 
+def test_segment_passes_the_ego_box(api: LidarSegClient, sim: SimulatedScan) -> None:
+    free = api.segment(sim.scan, sensor=OUSTER, ego_box="none").labels
+    boxed = api.segment(sim.scan, sensor=OUSTER, ego_box="8,12,-3,3,-5,5").labels
+    x = sim.scan.xyz
+    inside = (x[:, 0] >= 8) & (x[:, 0] <= 12) & (np.abs(x[:, 1]) <= 3) & (np.abs(x[:, 2]) <= 5)
+    assert np.count_nonzero(free[inside]) > 50 and not boxed[inside].any()
+    np.testing.assert_array_equal(free[~inside], boxed[~inside])
+
+
 def test_profiles_activate_and_errors(api: LidarSegClient, client: TestClient) -> None:
     assert [p["name"] for p in api.profiles()] == [OUSTER, VELODYNE]
     assert api.profile(VELODYNE)["q"]["coefficients"] == [2.0]

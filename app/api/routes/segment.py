@@ -20,7 +20,6 @@ from starlette.concurrency import run_in_threadpool
 from app.api.deps import ServiceDep
 from app.api.metrics import POINTS, observe_stages, request_state
 from app.api.schemas import SCAN_REQUEST_BODY, SegmentJSON, error_responses
-from app.errors import InvalidParameter
 from app.formats import decode_scan, format_for_media_type
 from app.pipeline.routing import RoutingDecision
 from app.pipeline.segmenter import SegmentResult
@@ -151,22 +150,6 @@ def _run(
     return _Encoded(content, response_type, result, decision, timing)
 
 
-def parse_ego_box(text: str | None) -> EgoBox | Literal["profile"] | None:
-    """The ``ego_box`` query value: omitted -> the profile's box, ``none`` -> no box, else six
-    numbers; InvalidParameter (422) naming the expected form otherwise."""
-    if text is None:
-        return "profile"
-    if text.strip().lower() == "none":
-        return None
-    try:
-        return EgoBox.parse(text)
-    except ValueError as exc:  # pydantic's ValidationError included (min >= max, inf, NaN)
-        raise InvalidParameter(
-            "ego_box must be 'none' or six finite numbers x_min,x_max,y_min,y_max,z_min,z_max "
-            "(metres, sensor frame) with min < max on every axis"
-        ) from exc
-
-
 def _format_scale(scale: float) -> str:
     return format(scale, ".10g")
 
@@ -217,7 +200,7 @@ async def segment(
 ) -> Response:
     media_type = scan_media_type(request.headers.get("content-type"))
     response_type = negotiate(request.headers.get("accept"))
-    box = parse_ego_box(ego_box)  # before the body is read: a bad value costs no upload
+    box = EgoBox.from_option(ego_box)  # before the body is read: a bad value costs no upload
     body = await request.body()
     out = await run_in_threadpool(
         _run,
