@@ -113,15 +113,17 @@ class EgoBox(_Frozen):
             rng: (N,) float32 metres, the points' ranges (a cheap pre-filter: only points
                 closer than the box's farthest corner are tested).
         Returns:
-            (K,) intp point indices, ascending.
+            (K,) intp point indices, ascending (points with R = 0, no return, are never
+            reported).
         """
         far = float(np.sqrt(sum(max(lo * lo, hi * hi) for lo, hi in (self.x, self.y, self.z))))
         with np.errstate(invalid="ignore"):
-            near = np.flatnonzero(rng <= np.float32(far))
-        p = xyz[near]
+            # R = 0 is a point without a return (label 0 anyway): RELLIS stores 52k of them.
+            near = np.flatnonzero((rng > 0) & (rng <= np.float32(far)))
         inside = np.ones(near.size, dtype=np.bool_)
         for k, (lo, hi) in enumerate((self.x, self.y, self.z)):
-            inside &= (p[:, k] >= lo) & (p[:, k] <= hi)
+            c = np.take(xyz[:, k], near)
+            inside &= (c >= lo) & (c <= hi)
         return near[inside]
 
 

@@ -34,6 +34,10 @@ def test_ego_box_contains_exactly_the_points_inside() -> None:
                               & (xyz[:, 1] <= 1) & (xyz[:, 2] >= -0.5) & (xyz[:, 2] <= 0.5))
     np.testing.assert_array_equal(got, want)
     assert {50, 65} <= set(got.tolist()) and not set(range(50)) & set(got.tolist())
+    # a point without a return (the origin, R = 0) is never inside, even in a box around it
+    around = EgoBox(x=(-1.0, 1.0), y=(-1.0, 1.0), z=(-1.0, 1.0))
+    pts = np.array([[0, 0, 0], [0.5, 0, 0], [3, 0, 0]], np.float32)
+    assert around.contains(pts, np.linalg.norm(pts, axis=1).astype(np.float32)).tolist() == [1]
 
 
 def test_builtin_profiles_carry_their_vehicle_box_and_round_trip() -> None:
