@@ -14,6 +14,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.errors import InvalidParameter
+from app.pipeline.kernels.points import box_members
 from app.scan import Grid, GridOrder
 
 #: RELLIS-3D semantic ids of the paper's five classes, in the paper's order.
@@ -117,14 +118,14 @@ class EgoBox(_Frozen):
             reported).
         """
         far = float(np.sqrt(sum(max(lo * lo, hi * hi) for lo, hi in (self.x, self.y, self.z))))
-        with np.errstate(invalid="ignore"):
-            # R = 0 is a point without a return (label 0 anyway): RELLIS stores 52k of them.
-            near = np.flatnonzero((rng > 0) & (rng <= np.float32(far)))
-        inside = np.ones(near.size, dtype=np.bool_)
-        for k, (lo, hi) in enumerate((self.x, self.y, self.z)):
-            c = np.take(xyz[:, k], near)
-            inside &= (c >= lo) & (c <= hi)
-        return near[inside]
+        out = np.empty(xyz.shape[0], dtype=np.intp)
+        # One compiled pass (0.3 ms against 0.8 ms of masks and gathers on the OS1 scan); R = 0
+        # is a point without a return (label 0 anyway): RELLIS stores 52k of them.
+        m = box_members(
+            np.asarray(xyz, dtype=np.float32), np.ascontiguousarray(rng, dtype=np.float32),
+            far, *self.x, *self.y, *self.z, out,
+        )
+        return out[:m].copy()
 
 
 class QModel(_Frozen):

@@ -59,9 +59,11 @@ def parse_version(text: str | int) -> int:
     if isinstance(text, int):
         value = text
     else:
-        if not re.fullmatch(r"[0-9]{1,9}", text.strip()):
+        digits = text.strip()
+        if not re.fullmatch(r"[0-9]{1,9}", digits):
             raise InvalidParameter(f"version must be a positive integer, got {quoted(text)}")
-        value = int(text)
+        # int() of the checked digits: str.strip() drops characters int() refuses ("\x1c1").
+        value = int(digits)
     if value <= 0:
         raise InvalidParameter(f"version must be a positive integer, got {value}")
     return value

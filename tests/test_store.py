@@ -53,6 +53,12 @@ def test_versions_must_be_positive_integers(text: str) -> None:
         parse_version(text)
 
 
+@pytest.mark.parametrize("text", [" 7", "7\n", "\x1c7", "7\x1f", "\u20077"])
+def test_versions_around_whitespace_python_strips_parse(text: str) -> None:
+    """str.strip() removes characters int() refuses (found by the schema fuzzing: "\x1c1")."""
+    assert parse_version(text) == 7
+
+
 def test_corrupt_file_is_detected(tmp_path: Path) -> None:
     store = ModelStore(tmp_path)
     store.publish("p", FILES, activate=True)

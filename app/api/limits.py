@@ -68,8 +68,9 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         limit = self.max_body_bytes
-        declared = Headers(scope=scope).get("content-length")
-        if declared is not None and declared.strip().isdigit() and int(declared) > limit:
+        declared = (Headers(scope=scope).get("content-length") or "").strip()
+        # ASCII digits only: str.isdigit() also accepts "²" and the like, which int() refuses.
+        if declared.isascii() and declared.isdigit() and int(declared) > limit:
             count_error("payload_too_large")
             await send_json_error(send, 413, too_large_message(limit))
             return

@@ -80,3 +80,27 @@ def incidence_alpha(
             if c > <float>1.0:  # NaN fails the test and stays NaN, as with np.minimum
                 c = 1.0
             out[i] = acosf(c)
+
+
+def box_members(
+    const float[:, :] xyz, const float[::1] rng, float far, float x0, float x1, float y0,
+    float y1, float z0, float z1, isize[::1] out,
+) -> int:
+    """Indices of the points with ``0 < R <= far`` inside the closed box [x0, x1] x [y0, y1]
+    x [z0, z1] (metres, compared in float32 like numpy's array-vs-scalar comparisons),
+    ascending, written into ``out`` ((N,) intp); returns their count. NaN coordinates are
+    never inside."""
+    cdef isize n = xyz.shape[0], p, m = 0
+    cdef float r, x, y, z
+    with nogil:
+        for p in range(n):
+            r = rng[p]
+            if not (r > 0 and r <= far):
+                continue
+            x = xyz[p, 0]
+            y = xyz[p, 1]
+            z = xyz[p, 2]
+            if x >= x0 and x <= x1 and y >= y0 and y <= y1 and z >= z0 and z <= z1:
+                out[m] = p
+                m += 1
+    return m
