@@ -119,7 +119,7 @@ class EgoBox(_Frozen):
         """
         far = float(np.sqrt(sum(max(lo * lo, hi * hi) for lo, hi in (self.x, self.y, self.z))))
         out = np.empty(xyz.shape[0], dtype=np.intp)
-        # One compiled pass (0.3 ms against 0.8 ms of masks and gathers on the OS1 scan); R = 0
+        # One compiled pass (0.3 ms against 0.5 ms of masks and gathers on the OS1 scan); R = 0
         # is a point without a return (label 0 anyway): RELLIS stores 52k of them.
         m = box_members(
             np.asarray(xyz, dtype=np.float32), np.ascontiguousarray(rng, dtype=np.float32),

@@ -38,7 +38,7 @@ from app.fitting.modes import ModeTableFitter
 from app.fitting.qr import QFitter
 from app.fitting.validation import azimuth_sector_folds
 from app.formats import semantic_ids
-from app.pipeline.alpha import GeometricAlpha
+from app.pipeline.alpha import AlphaPredictor, GeometricAlpha
 from app.pipeline.calibration import calibrated_intensity
 from app.pipeline.classify import ModeClassifier, ModeTable
 from app.pipeline.features import PointFeatures, compute_features, phases
@@ -50,7 +50,6 @@ from app.pipeline.segmenter import (
     PROFILE_FILE,
     Q_FILE,
     REPORT_FILE,
-    AlphaPredictor,
     ScanFeatures,
     Segmenter,
 )

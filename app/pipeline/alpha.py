@@ -287,7 +287,8 @@ class GeometricAlpha:
 
     def predict_at(self, normals: F32, beams: F32, idx: npt.NDArray[np.intp]) -> F32:
         """``predict(normals[idx], beams[idx])`` without the gathers, in one compiled pass
-        (0.2 ms against 1.3 ms on the 45,570 selected points of the RELLIS OS1 scan).
+        (0.56 ms against 2.2 ms with the gathers on the 45,570 selected points of the RELLIS
+        OS1 scan).
 
         Args:
             normals, beams: (N, 3) float32 unit vectors. idx: (M,) point indices.

@@ -68,22 +68,20 @@ Logs and square roots are part of the definitions so that a network sees well-sc
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
-import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
-import open3d as o3d
 
 from app.errors import BadInput, InvalidParameter
 from app.pipeline.geometry import StaggerCache
 from app.pipeline.kernels import features as kern
+from app.pipeline.scratch import Scratch, scratch
 from app.scan import Grid
 
 F32 = npt.NDArray[np.float32]
@@ -209,53 +207,6 @@ def check_feature_names(names: Sequence[str]) -> tuple[str, ...]:
     if not out or len(set(out)) != len(out):
         raise InvalidParameter("feature names must be a non-empty list without repeats")
     return out
-
-
-# ---------------------------------------------------------------------------- scratch
-class _Scratch:
-    """Scratch arrays reused from scan to scan for values that do not escape a call: fresh
-    large numpy temporaries cost page faults on every scan. Buffers are kept with 25 %
-    headroom, so that scans with a few more rows than the last one reuse them too."""
-
-    def __init__(self) -> None:
-        self._bufs: dict[str, np.ndarray] = {}
-
-    def get(self, name: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
-        """A C-contiguous array of ``shape`` and ``dtype`` (uninitialised)."""
-        size = math.prod(shape)
-        buf = self._bufs.get(name)
-        if buf is None or buf.dtype != np.dtype(dtype) or buf.size < size:
-            buf = np.empty(size + size // 4, dtype=dtype)
-            self._bufs[name] = buf
-        return buf[:size].reshape(shape)
-
-
-_POOL: list[_Scratch] = []
-_POOL_LOCK = threading.Lock()
-#: Scratch sets kept between calls (bounds memory under concurrency: ~6 MB each for OS1-64).
-_POOL_MAX = 2
-_HELD = threading.local()
-
-
-@contextlib.contextmanager
-def _scratch() -> Iterator[_Scratch]:
-    """A scratch set for the duration of one call, thread-safe: a thread holds one set at a
-    time, and calls nested inside it get the same set (so nested users take distinct
-    names), other threads other sets."""
-    held: _Scratch | None = getattr(_HELD, "ws", None)
-    if held is not None:
-        yield held
-        return
-    with _POOL_LOCK:
-        ws = _POOL.pop() if _POOL else _Scratch()
-    _HELD.ws = ws
-    try:
-        yield ws
-    finally:
-        _HELD.ws = None
-        with _POOL_LOCK:
-            if len(_POOL) < _POOL_MAX:
-                _POOL.append(ws)
 
 
 # ---------------------------------------------------------------------------- neighbourhoods
@@ -464,7 +415,7 @@ class ImageNeighbourhood:
         lay = self.lay
         offs, g = self._all_gates()
         res = np.empty_like(ch) if out is None else out
-        with _scratch() as ws:
+        with scratch() as ws:
             hs = res if self.hr == 0 else ws.get("hs", ch.shape)
             kern.window_sums(
                 ch, g, offs, 2 * self.hc, lay.pc, lay.total - lay.pc, lay.pr * lay.wp,
@@ -479,7 +430,7 @@ class ImageNeighbourhood:
         ``channels`` at the cells ``rows`` (M,) intp (the first on ties; a NaN wins from where
         it appears); ``ids`` (K,) uint32. The sums live in scratch: they do not escape."""
         out = np.empty(rows.size, dtype=np.uint32)
-        with _scratch() as ws:
+        with scratch() as ws:
             sums = self.window_sums(channels, centre_weight, out=ws.get("lab", channels.shape))
             kern.argmax_labels(sums, rows, np.ascontiguousarray(ids, dtype=np.uint32), out)
         return out
@@ -616,7 +567,7 @@ class ProjectedNeighbourhood(ImageNeighbourhood):
         r_ext = _point_ranges(rng, valid)
         wr = int(params.target_cols)
         pr, pc = params.half_rows, max(params.half_cols, 2)
-        with _scratch() as ws:
+        with scratch() as ws:
             use = ws.get("use", (n,), np.intp)
             p = ws.get("p", (3, n))
             elev = ws.get("elev", (n,))
@@ -663,6 +614,10 @@ class PointNeighbourhood:
         use = np.flatnonzero(valid)
         nb = np.full((n + 1, k), n, dtype=np.intp)  # n = the empty cell
         if use.size:
+            # Imported here: open3d costs ~1 s at import and only these windows (clouds
+            # without beams) need it (see geometry.unorganised_normals).
+            import open3d as o3d
+
             pts = o3d.core.Tensor.from_numpy(np.ascontiguousarray(xyz[use], dtype=np.float32))
             nns = o3d.core.nns.NearestNeighborSearch(pts)
             # k-nearest search plus a distance cut: open3d's tensor hybrid search measured
@@ -800,7 +755,7 @@ class PointFeatures:
         return self.neighbourhood.rows_to_points(row_labels, self.row_of_cell)
 
 
-class _Physics(Protocol):
+class Physics(Protocol):
     """What the features read from :class:`app.pipeline.segmenter.ScanFeatures`."""
 
     intensity: F32
@@ -864,7 +819,7 @@ def _eigen_shape(s: F32, inv: F32, ok: Bool) -> tuple[F32, F32, F32]:
 
 def compute_features(
     xyz: F32,
-    physics: _Physics,
+    physics: Physics,
     grid: Grid | None,
     params: FeatureParams = FeatureParams(),
     names: Sequence[str] = DEFAULT_FEATURES,
@@ -924,7 +879,7 @@ def compute_features(
     # Row-major (M, F) written directly by the kernels (one cache line per row at F = 16);
     # fresh, since it escapes. Everything else per scan lives in reused scratch.
     mat = np.empty((m, len(names)), dtype=np.float32)
-    with _scratch() as ws:
+    with scratch() as ws:
         # x, y, z, R, 1 + I R², the cosine log_rho divides by, normal ok (see point_block).
         prim = ws.get("prim", (7, m))
         nrm = np.asarray(physics.normals, dtype=np.float32)
@@ -985,7 +940,7 @@ def compute_features(
 
 
 def _ground_features(
-    ws: _Scratch, px: F32, py: F32, z: F32, params: FeatureParams, mat: F32, cols: Index,
+    ws: Scratch, px: F32, py: F32, z: F32, params: FeatureParams, mat: F32, cols: Index,
     above_ground: bool,
 ) -> None:
     """The height features (columns ``cols`` of :data:`_GROUND` order, -1 = not wanted) of

@@ -35,13 +35,14 @@ from app.errors import BadInput, InvalidParameter, ModelLoadError
 from app.pipeline.alpha import open_session, read_model_file
 from app.pipeline.features import (
     FeatureParams,
+    Physics,
     PointFeatures,
     StaggerCache,
-    _scratch,
     check_feature_names,
     compute_features,
 )
 from app.pipeline.kernels import features as kern
+from app.pipeline.scratch import scratch
 from app.scan import Grid
 
 F32 = npt.NDArray[np.float32]
@@ -211,7 +212,7 @@ def smooth_labels(
     if smoothing.passes == 0:
         return feats.labels_from_rows(best_class(per_row, class_ids))
     cw = smoothing.centre_weight
-    with _scratch() as ws:
+    with scratch() as ws:
         cells = feats.to_cells(per_row, out=ws.get("scores", (per_row.shape[0],
                                                               feats.row_of_cell.size)))
         # Every pass but the last over all cells; the last one only at the rows, fused with
@@ -235,16 +236,6 @@ def best_class(scores: F32, class_ids: tuple[int, ...]) -> Labels:
     kern.argmax_labels(s, np.arange(s.shape[1], dtype=np.intp),
                        np.asarray(class_ids, dtype=np.uint32), out)
     return out
-
-
-class _Physics(Protocol):
-    intensity: F32
-    rng: F32
-    valid: npt.NDArray[np.bool_]
-    normals: F32
-    beams: F32
-    normal_ok: npt.NDArray[np.bool_]
-    shifts: npt.NDArray[np.int64] | None
 
 
 class FusedClassifier:
@@ -276,13 +267,13 @@ class FusedClassifier:
         return cls(model, model.names, model.params, model.class_ids,
                    model.smoothing if smoothing is None else smoothing)
 
-    def features(self, xyz: F32, physics: _Physics, grid: Grid | None) -> PointFeatures:
+    def features(self, xyz: F32, physics: Physics, grid: Grid | None) -> PointFeatures:
         """The scan's feature matrix (see :func:`app.pipeline.features.compute_features`)."""
         return compute_features(xyz, physics, grid, self.params, self.names,
                                 stagger=self.stagger)
 
     def predict(
-        self, xyz: F32, physics: _Physics, grid: Grid | None
+        self, xyz: F32, physics: Physics, grid: Grid | None
     ) -> tuple[Labels, dict[str, float]]:
         """Labels of a whole scan.
 

@@ -55,10 +55,8 @@ neighbour and get no normal (ok = False).
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import threading
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Literal
 
@@ -69,6 +67,7 @@ from app.errors import BadInput, InvalidParameter
 from app.pipeline.kernels import checks as _checks
 from app.pipeline.kernels import normals as _kernels
 from app.pipeline.kernels import points as _points
+from app.pipeline.scratch import Scratch, scratch
 from app.profiles import NormalParams
 from app.scan import Grid, Scan
 
@@ -164,8 +163,8 @@ def prepare_points(
 
     The same bits as :func:`ranges`, ``intensity * float32(scale)`` (NaN where the point is not
     finite), the float32 range comparisons and :func:`beam_directions` of the zeroed invalid
-    points (measured 0.8 ms against 5.2 ms of numpy passes and copies on the 131,072-point
-    scan).
+    points (0.8 ms on the 131,072-point scan; it replaced separate numpy passes for these and
+    a zeroed copy of the coordinates that alone cost 2.2 ms).
 
     Args:
         xyz: (N, 3) float32 metres, any strides. intensity: (N,) float32, any stride.
@@ -514,39 +513,6 @@ def _smooth_half_cols(cols: int) -> int:
     return max(1, int(cols * 3 / 2048 + 0.5))
 
 
-class _Workspace:
-    """Scratch arrays reused from scan to scan: fresh multi-megabyte numpy temporaries cost
-    page faults on every call (measured ~25% of the organised normals' time)."""
-
-    def __init__(self) -> None:
-        self._arrays: dict[str, np.ndarray] = {}
-
-    def get(self, name: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
-        arr = self._arrays.get(name)
-        if arr is None or arr.shape != shape or arr.dtype != np.dtype(dtype):
-            arr = np.empty(shape, dtype=dtype)
-            self._arrays[name] = arr
-        return arr
-
-
-_POOL: list[_Workspace] = []
-_POOL_LOCK = threading.Lock()
-#: Workspaces kept between calls (bounds memory under concurrency: ~15 MB each for 131k).
-_POOL_MAX = 2
-
-
-@contextlib.contextmanager
-def _workspace() -> Iterator[_Workspace]:
-    with _POOL_LOCK:
-        ws = _POOL.pop() if _POOL else _Workspace()
-    try:
-        yield ws
-    finally:
-        with _POOL_LOCK:
-            if len(_POOL) < _POOL_MAX:
-                _POOL.append(ws)
-
-
 class _BandOps:
     """Gates and scratch of one band: ``lo < R_nb < hi`` with ``lo, hi = R_c (1 ∓ j)``.
 
@@ -558,7 +524,7 @@ class _BandOps:
     """
 
     def __init__(
-        self, ws: _Workspace, rp: np.ndarray, band: _Band, max_range_jump: float,
+        self, ws: Scratch, rp: np.ndarray, band: _Band, max_range_jump: float,
         vertical: np.ndarray | None = None,
     ) -> None:
         self.ws, self.rp, self.band = ws, rp, band
@@ -771,7 +737,7 @@ def _normals_on_layout(
     n_pts = xyz.shape[0]
     total = lay.idx.size
     valid_u8 = valid.view(np.uint8)
-    with _workspace() as ws:
+    with scratch() as ws:
         rp = ws.get("rp", (total,))
         _kernels.gather_ranges(rng, valid_u8, lay.idx, rp)
         if method == "pca":
@@ -803,7 +769,7 @@ def _normals_on_layout(
 
 
 def _pca_on_layout(
-    ws: _Workspace, xyz: F32, valid: Bool, rp: np.ndarray, lay: _Layout, max_range_jump: float,
+    ws: Scratch, xyz: F32, valid: Bool, rp: np.ndarray, lay: _Layout, max_range_jump: float,
     vertical: np.ndarray | None,
 ) -> tuple[F32, Bool]:
     """The "pca" estimator band by band on padded ranges ``rp``; scan-order outputs."""
@@ -1336,7 +1302,7 @@ def grid_is_plausible(xyz: F32, grid: Grid) -> bool:
     spread = np.empty(grid.rows, dtype=np.float64)
     counts = np.empty(grid.rows, dtype=np.int64)
     # One compiled pass: elevations of the sampled returns, row medians and deviations
-    # (0.44 ms against ~0.7 ms of small numpy passes and sorts).
+    # (0.43 ms against 0.83 ms of small numpy passes and sorts).
     _checks.row_elevation_medians(xyz, _grid_sample(grid), med, spread, counts)
     rows = np.flatnonzero(counts >= 4)
     if rows.size < max(3, grid.rows // 4):

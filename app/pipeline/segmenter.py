@@ -19,13 +19,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from app.errors import InvalidParameter, LidarSegError, ModelLoadError, NotFitted
-from app.pipeline.alpha import AlphaModel, GeometricAlpha
+from app.pipeline.alpha import AlphaModel, AlphaPredictor, GeometricAlpha
 from app.pipeline.calibration import calibrated_intensity
 from app.pipeline.classify import ModeClassifier, ModeTable
 from app.pipeline.fused import FusedClassifier, FusedModel
@@ -51,10 +51,6 @@ REPORT_FILE = "report.json"
 
 ClassifierKind = Literal["modes", "fused"]
 _GEOMETRIC = GeometricAlpha()
-
-
-class AlphaPredictor(Protocol):
-    def predict(self, normals: F32, beams: F32) -> F32: ...
 
 
 @dataclass

@@ -38,8 +38,8 @@ from app.errors import InvalidParameter
 from app.fitting.alpha_train import alpha_ground_truth
 from app.fitting.stats import ClassHistograms, RangeBinnedMax, log_edges
 from app.formats import semantic_ids
-from app.pipeline.alpha import GeometricAlpha
-from app.pipeline.segmenter import AlphaPredictor, ScanFeatures, Segmenter
+from app.pipeline.alpha import AlphaPredictor, GeometricAlpha
+from app.pipeline.segmenter import ScanFeatures, Segmenter
 from app.profiles import PAPER_CLASSES
 from app.scan import Scan
 

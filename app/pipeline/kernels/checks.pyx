@@ -1,6 +1,6 @@
 # cython: language_level=3
 """The per-row statistics behind ``geometry.grid_is_plausible`` (is the point order a range
-image?) in one pass: 0.44 ms against ~0.7 ms of small numpy passes and sorts per OS1-64 scan;
+image?) in one pass: 0.43 ms against 0.83 ms of small numpy passes and sorts per OS1-64 scan;
 the same statistics up to the last bit of an asin (tests compare them with the numpy form).
 """
 
