@@ -258,8 +258,9 @@ def builtin_profiles() -> dict[str, SensorProfile]:
         normals=NormalParams(max_range_jump=0.25, radius_m=0.8, max_nn=16),
         reference_profile="ouster-os1-64",
         # The same vehicle seen by its VLP-32C (no ground truth of its own): the box around
-        # the returns of vel000104 within 2.1 m of the sensor (8,849 of them, above the
-        # ground), mostly the vehicle behind the sensor and the mount under it.
+        # the returns of vel000104 within 2.1 m of the sensor (all 8,853 of them, above the
+        # ground; 8,860 returns in all, none beyond 2.22 m), mostly the vehicle behind the
+        # sensor and the mount under it.
         ego_box=EgoBox(x=(-1.95, 0.5), y=(-0.75, 1.65), z=(-0.9, 0.6)),
     )
     return {p.name: p for p in (ouster, velodyne)}

@@ -12,7 +12,7 @@ from app.pipeline.segmenter import Segmenter
 from app.profiles import PAPER_CLASSES, EgoBox, QModel, builtin_profiles
 from app.scan import Scan
 from app.store import ModelStore
-from tests.conftest import RELLIS_OS1_LABELS, RELLIS_OS1_SCAN, REPO, require
+from tests.conftest import RELLIS_OS1_LABELS, RELLIS_OS1_SCAN, RELLIS_VLP_SCAN, REPO, require
 from tests.simulator import SimulatedScan, default_scene, simulate, unorganised
 
 GAIN = 4.0e4  # raw counts at 1 m for rho = 1: puts intensities in the hundreds at 5-20 m
@@ -181,3 +181,17 @@ def test_the_shipped_ego_box_holds_exactly_the_void_vehicle_returns_of_rellis() 
     assert changed.sum() > 15000 and (truth[changed] == 0).all() and not boxed.labels[changed].any()
     # ...and without it they would all be called a class (the fused path labels every return)
     assert (free.labels[changed] != 0).all()
+
+
+@pytest.mark.data
+def test_the_shipped_velodyne_ego_box_is_the_structure_around_the_sensor() -> None:
+    """vel000104 has no ground truth: the box is the one around its returns within 2.1 m."""
+    require(RELLIS_VLP_SCAN)
+    box = builtin_profiles()["velodyne-vlp32c"].ego_box
+    assert box is not None
+    xyz = np.fromfile(RELLIS_VLP_SCAN, "<f4").reshape(-1, 4)[:, :3]
+    rng = np.linalg.norm(xyz, axis=1).astype(np.float32)
+    inside = box.contains(xyz, rng)
+    near = np.flatnonzero(rng < 2.1)
+    assert near.size == 8853 and np.isin(near, inside).all() and inside.size == 8860
+    assert rng[inside].max() < 2.25  # nothing of the scene farther out is silenced
