@@ -365,11 +365,6 @@ class AlphaNetRegressor:
                 h = np.maximum(h, np.float32(0)) if self.activation == "relu" else np.tanh(h)
         return np.clip(h[:, 0], np.float32(0.0), np.float32(math.pi / 2)).astype(np.float32)
 
-    def score_mae(self, X: npt.ArrayLike, y: npt.ArrayLike) -> float:
-        """Mean absolute error (radians) of :meth:`predict` on ``(X, y)``."""
-        t = np.asarray(y, dtype=np.float64)
-        return float(np.mean(np.abs(self.predict(X).astype(np.float64) - t)))
-
     def weights_sha256(self) -> str:
         """SHA-256 of the float32 weights (little-endian, layer order) — the model's identity."""
         h = hashlib.sha256()

@@ -295,12 +295,6 @@ class FusedMLPClassifier:
         return bytes(model.SerializeToString())
 
 
-def class_ids_for(cfg: FusedConfig) -> tuple[int, ...]:
-    """The label ids a model of ``cfg`` predicts: the five classes (+ OTHER_ID)."""
-    ids = tuple(PAPER_CLASSES.values())
-    return (*ids, OTHER_ID) if cfg.other_class else ids
-
-
 def training_rows(
     feats: PointFeatures, labels: npt.ArrayLike, mask: npt.ArrayLike, cfg: FusedConfig
 ) -> tuple[F32, npt.NDArray[np.int64]]:

@@ -325,13 +325,6 @@ class ClassHistograms:
         self._counts: I64 = np.zeros((len(self.class_ids), e.size - 1), dtype=np.int64)
         self._outside: I64 = np.zeros(len(self.class_ids), dtype=np.int64)
 
-    @classmethod
-    def log_spaced(
-        cls, lo: float, hi: float, n_bins: int, classes: Mapping[str, int] | Iterable[int]
-    ) -> ClassHistograms:
-        """Histograms on ``n_bins`` log-spaced bins from ``lo`` to ``hi``."""
-        return cls(log_edges(lo, hi, n_bins), classes)
-
     @property
     def n_bins(self) -> int:
         return int(self.edges.size - 1)

@@ -96,11 +96,6 @@ class LabelTransfer:
     distances: F64
     matched: npt.NDArray[np.bool_]
 
-    @property
-    def median_distance_m(self) -> float:
-        d = self.distances[np.isfinite(self.distances)]
-        return float(np.median(d)) if d.size else float("nan")
-
 
 def _returns(xyz: F64) -> npt.NDArray[np.bool_]:
     """Points that are real returns: finite and not the (0, 0, 0) no-return marker."""

@@ -69,10 +69,6 @@ class ModeTable:
         """Mode of ``class_id`` (counts·m²)."""
         return self.modes[self.class_ids.index(int(class_id))]
 
-    def by_name(self) -> dict[str, float]:
-        """``{name: mode}``."""
-        return dict(zip(self.names, self.modes, strict=True))
-
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe columnar form: ``class_ids``, ``names``, ``modes``, ``spreads``,
         ``counts`` (one entry per class, same order), ``space`` and ``units``."""
@@ -142,11 +138,6 @@ class ModeClassifier:
     def classes_(self) -> npt.NDArray[np.uint32]:
         """(K',) uint32 predictable class ids in ascending mode order."""
         return self._classes.copy()
-
-    @property
-    def boundaries_(self) -> npt.NDArray[np.float64]:
-        """(K'-1,) f64 decision boundaries in counts·m² (ascending)."""
-        return self._bounds.copy()
 
     def predict(self, rho: npt.ArrayLike) -> npt.NDArray[np.uint32]:
         """Class id per point.

@@ -129,6 +129,11 @@ def test_ground_truth_with_reference_maxima_equals_the_pooled_computation() -> N
 Trained = tuple[AlphaNetRegressor, np.ndarray, np.ndarray]
 
 
+def _mae(net: AlphaNetRegressor, x: np.ndarray, y: np.ndarray) -> float:
+    """Mean absolute error (radians) of the network's α on ``(x, y)``."""
+    return float(np.mean(np.abs(net.predict(x).astype(np.float64) - y)))
+
+
 def _unit(a: np.ndarray) -> np.ndarray:
     return a / np.linalg.norm(a, axis=1, keepdims=True)
 
@@ -153,7 +158,7 @@ def trained() -> Trained:
 def test_network_learns_arccos_of_the_dot_product(trained: Trained) -> None:
     net, _, _ = trained
     x_test, y_test = _geometric_rows(5_000, 1)
-    mae = net.score_mae(x_test, y_test)
+    mae = _mae(net, x_test, y_test)
     assert mae < 0.03, mae  # 1.7°; the constant (median) model scores ~0.3 rad
     assert net.n_features_in_ == 6
     assert len(net.loss_curve_) == 30 and net.loss_curve_[-1] < 0.2 * net.loss_curve_[0]
@@ -183,7 +188,7 @@ def test_sample_weight_zero_rows_do_not_count() -> None:
     w = np.r_[np.ones(4_000), np.zeros(4_000)]
     net = AlphaNetRegressor(epochs=30, seed=0).fit(x, noisy, sample_weight=w)
     x_test, y_test = _geometric_rows(3_000, 4)
-    assert net.score_mae(x_test, y_test) < 0.05
+    assert _mae(net, x_test, y_test) < 0.05
 
 
 def test_network_validation() -> None:

@@ -9,7 +9,6 @@ from app.errors import BadInput, InvalidParameter, NotFitted
 from app.fitting.fused_train import (
     FusedConfig,
     FusedMLPClassifier,
-    class_ids_for,
     fit_fused,
     fused_manifest,
     training_rows,
@@ -108,7 +107,6 @@ def test_training_rows_and_the_other_class(
     assert n_concrete > 50
     assert np.sum(yo == OTHER_ID) == n_concrete
     assert yo.size == y5.size + n_concrete
-    assert class_ids_for(FusedConfig(other_class=True))[-1] == OTHER_ID
     # a mask keeps only its points
     half = np.zeros(labels.size, dtype=bool)
     half[: labels.size // 2] = True

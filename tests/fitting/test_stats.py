@@ -130,9 +130,9 @@ def test_class_histograms_merge_and_json_round_trip() -> None:
     rng = np.random.default_rng(3)
     values = rng.lognormal(9, 1, 10_000)
     labels = rng.choice(np.array([3, 4, 17], dtype=np.uint32), values.size)
-    whole = ClassHistograms.log_spaced(1e2, 1e7, 128, [3, 4, 17]).update(values, labels)
-    a = ClassHistograms.log_spaced(1e2, 1e7, 128, [3, 4, 17]).update(values[:3333], labels[:3333])
-    b = ClassHistograms.log_spaced(1e2, 1e7, 128, [3, 4, 17]).update(values[3333:], labels[3333:])
+    whole = ClassHistograms(log_edges(1e2, 1e7, 128), [3, 4, 17]).update(values, labels)
+    a = ClassHistograms(log_edges(1e2, 1e7, 128), [3, 4, 17]).update(values[:3333], labels[:3333])
+    b = ClassHistograms(log_edges(1e2, 1e7, 128), [3, 4, 17]).update(values[3333:], labels[3333:])
     merged = a.merge(b)
     back = ClassHistograms.from_dict(json.loads(json.dumps(merged.to_dict(), allow_nan=False)))
     for c in (3, 4, 17):
@@ -140,6 +140,6 @@ def test_class_histograms_merge_and_json_round_trip() -> None:
         np.testing.assert_array_equal(back.counts(c), whole.counts(c))
         assert back.outside(c) == whole.outside(c)
     with pytest.raises(InvalidParameter):
-        a.merge(ClassHistograms.log_spaced(1e2, 1e7, 64, [3, 4, 17]))
+        a.merge(ClassHistograms(log_edges(1e2, 1e7, 64), [3, 4, 17]))
     with pytest.raises(BadInput):
         ClassHistograms.from_dict({"kind": "class_histograms", "edges": "x"})

@@ -9,6 +9,7 @@ import pytest
 
 from app.errors import BadInput, InvalidParameter
 from app.fitting.transfer import (
+    LabelTransfer,
     load_rigid_transform,
     quaternion_to_rotation,
     transfer_labels,
@@ -130,6 +131,11 @@ def test_transfer_bad_arguments() -> None:
         transfer_labels(src, np.ones(3), src, np.eye(3), np.zeros(3), max_distance_m=0.0)
 
 
+def _median_distance(res: LabelTransfer) -> float:
+    """Median distance (m) to the nearest source return over the destination's returns."""
+    return float(np.median(res.distances[np.isfinite(res.distances)]))
+
+
 @pytest.mark.data
 def test_real_rellis_pair(rellis_os1: tuple[Path, Path], rellis_vlp: tuple[Path, Path]) -> None:
     """Ouster labels onto the Velodyne scan of the same place (data README: ~0.2 m median)."""
@@ -143,9 +149,9 @@ def test_real_rellis_pair(rellis_os1: tuple[Path, Path], rellis_vlp: tuple[Path,
     assert np.linalg.det(rot) == pytest.approx(1.0)
     res = transfer_labels_detailed(os_pts, labels, vlp, rot, t, max_distance_m=0.5)
     # measured: median 0.200 m; with the identity instead of the transform it is 1.38 m
-    assert 0.15 < res.median_distance_m < 0.25
+    assert 0.15 < _median_distance(res) < 0.25
     ident = transfer_labels_detailed(os_pts, labels, vlp, np.eye(3), np.zeros(3))
-    assert ident.median_distance_m > 3 * res.median_distance_m
+    assert _median_distance(ident) > 3 * _median_distance(res)
     assert 0.7 < res.matched.mean() < 0.85  # measured 0.77
     got = {c: int((res.labels == c).sum()) for c in (3, 4, 19)}
     assert all(n > 2_000 for n in got.values()), got  # grass, tree, bush all reach the VLP

@@ -97,7 +97,6 @@ def test_json_round_trip() -> None:
     back = ModeTable.from_dict(json.loads(json.dumps(t.to_dict(), allow_nan=False)))
     assert back == t
     assert back.mode_of(4) == 30_000.25
-    assert back.by_name() == {"c3": 12_000.5, "c4": 30_000.25, "c17": 5_000.0}
 
 
 def test_malformed_and_invalid_tables() -> None:
