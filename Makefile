@@ -12,7 +12,7 @@ SYSTEM_LIBS := libusb-1.0-0 libgl1 libgomp1 libegl1
 TEST_SYSTEM_PKGS := chromium fonts-dejavu-core
 
 .PHONY: bootstrap system-deps build-deps apt-packages test-system-deps venv install install-test serve test lint typecheck \
-        model-store bench soak clean docker-build docker-check
+        model-store bench soak screenshots clean docker-build docker-check
 
 # Installs the Debian packages named in $(1) that are missing (root or sudo).
 define apt_install
@@ -85,6 +85,12 @@ model-store: install-test
 	rm -rf $(STORE).new
 	$(PY) -m app.fitting.build_store --data $(DATA) --store $(STORE).new
 	rm -rf $(STORE) && mv $(STORE).new $(STORE)
+
+# Refresh the README's screenshots (docs/img/) on purpose: the two viewer tests that take them,
+# told to save them there. `make test` saves them in a temporary folder and leaves the tree alone.
+screenshots: install-test
+	LIDARSEG_SCREENSHOTS_DIR=$(CURDIR)/docs/img $(VENV)/bin/pytest -q tests/viewer \
+	  -k "test_a_real_scan_is_segmented_drawn_and_counted and auto or test_report_page_renders_every_plot"
 
 bench: install-test
 	$(PY) -m bench.run --data $(DATA) --out bench/results.json

@@ -9,6 +9,7 @@ Device (Subzero)))" with or without the flag, which future Chromium versions may
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -27,14 +28,31 @@ CHROMIUM_ARGS = [
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
     "--enable-unsafe-swiftshader",
 ]
-#: Where the test run writes the README's screenshots (committed by hand).
-SCREENSHOTS = REPO / "docs" / "img"
+#: The README's screenshots, refreshed on purpose by ``make screenshots`` only.
+DOCS_IMG = REPO / "docs" / "img"
+#: Set (to a folder) by ``make screenshots``: the tests then save their screenshots there. Unset,
+#: they go to a temporary folder, so that ``make test`` never rewrites a tracked file.
+SCREENSHOTS_ENV = "LIDARSEG_SCREENSHOTS_DIR"
 
 
-def screenshot_path(name: str) -> str:
-    """``docs/img/<name>`` (the folder is created when missing)."""
-    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
-    return str(SCREENSHOTS / name)
+@pytest.fixture(scope="package")
+def screenshots(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder the tests save their screenshots in: ``$LIDARSEG_SCREENSHOTS_DIR`` (created
+    when missing) or a fresh temporary folder."""
+    chosen = os.environ.get(SCREENSHOTS_ENV)
+    if not chosen:
+        return tmp_path_factory.mktemp("screenshots")
+    folder = Path(chosen)
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def save_screenshot(page: Any, folder: Path, name: str) -> Path:
+    """Full-page PNG of ``page`` as ``folder/name``; fails unless a PNG was written."""
+    path = folder / name
+    page.screenshot(path=str(path), full_page=True)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
+    return path
 
 
 @pytest.fixture(scope="package")

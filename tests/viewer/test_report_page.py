@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -15,7 +16,7 @@ from tests.api.helpers import OUSTER, VELODYNE
 from tests.conftest import RELLIS_OS1_LABELS, RELLIS_OS1_SCAN
 from tests.e2e.server import Server
 from tests.simulator import OUSTER_LIKE_GAIN, default_scene, simulate
-from tests.viewer.conftest import screenshot_path
+from tests.viewer.conftest import save_screenshot
 
 pytestmark = pytest.mark.e2e
 
@@ -46,7 +47,7 @@ def version_with_plots(server: Server) -> int:
     return store.publish(OUSTER, files, activate=False)
 
 
-def test_report_page_renders_every_plot(page: Any, server: Server) -> None:
+def test_report_page_renders_every_plot(page: Any, server: Server, screenshots: Path) -> None:
     version = version_with_plots(server)
     resp = page.goto(f"{server.url}/profiles/{OUSTER}/{version}/report")
     assert resp is not None and resp.status == 200
@@ -62,7 +63,7 @@ def test_report_page_renders_every_plot(page: Any, server: Server) -> None:
                           "Calibrated intensity per class with the fitted modes",
                           "α ground truth vs α model"]
     assert "Validation (IoU %)" in page.inner_text("main")
-    page.screenshot(path=screenshot_path("report.png"), full_page=True)
+    save_screenshot(page, screenshots, "report.png")
 
 
 def test_velodyne_report_shows_q_and_links_back(page: Any, server: Server) -> None:

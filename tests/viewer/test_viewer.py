@@ -18,7 +18,7 @@ from app.formats import encode_scan
 from app.reports.ontology import RELLIS_ONTOLOGY, UNLABELLED_DISPLAY_RGB
 from tests.e2e.server import Server
 from tests.simulator import OUSTER_LIKE_GAIN, default_scene, simulate
-from tests.viewer.conftest import screenshot_path, server_labels
+from tests.viewer.conftest import save_screenshot, server_labels
 
 pytestmark = pytest.mark.e2e
 
@@ -77,8 +77,8 @@ def class_colours(ids: np.ndarray) -> dict[int, tuple[int, int, int]]:
 
 
 @pytest.mark.parametrize("renderer", ["webgl", "auto"])
-def test_a_real_scan_is_segmented_drawn_and_counted(page: Any, server: Server,
-                                                    scan_file: Path, renderer: str) -> None:
+def test_a_real_scan_is_segmented_drawn_and_counted(page: Any, server: Server, scan_file: Path,
+                                                    renderer: str, screenshots: Path) -> None:
     body = scan_file.read_bytes()
     truth, headers = server_labels(server, body, "application/octet-stream")
     ids, counts = np.unique(truth, return_counts=True)
@@ -112,7 +112,7 @@ def test_a_real_scan_is_segmented_drawn_and_counted(page: Any, server: Server,
             assert drawn[cid] > 20, (canvas, cid, drawn)
         assert sum(drawn[c] for c in big) > 3000, (canvas, drawn)
     if renderer == "auto":
-        page.screenshot(path=screenshot_path("viewer.png"), full_page=True)
+        save_screenshot(page, screenshots, "viewer.png")
 
 
 def test_legend_toggles_a_class_and_the_3d_view_rotates(page: Any, server: Server,
