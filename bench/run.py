@@ -22,7 +22,19 @@ Pinned: every server process and this process run with ``OMP_NUM_THREADS=1`` (al
 MKL) and ``LIDARSEG_ORT_THREADS=1`` (onnxruntime intra-op threads), i.e. one core per worker.
 Other processes on the machine disturb numbers: each phase records the CPU time used by
 processes that are not ours (``foreign_cores``, averaged over the phase) and flags phases
-where it exceeds 0.25 of a core.
+where it exceeds 0.25 of a core. A flagged phase is measured again (``--retries``, after
+``--retry-wait`` seconds); a target counts only when every phase it reads was undisturbed.
+
+Exit status (``make bench`` fails on anything but 0): 0 every target passed and no phase was
+disturbed; 1 a target failed on undisturbed measurements (or the labels over HTTP differ from
+the in-process labels); 3 no target failed, but a phase was still disturbed after its retries,
+so the run proves nothing either way (which phases and which targets is printed last).
+
+Adding a phase (e.g. an overload phase from its own module): measure it in a function that
+returns a dict with the :meth:`LoadMeter.phase` fields, call it through
+``PhaseRunner.run("<section>.<case>", ...)`` in :func:`main` (the result lands in
+``doc[section][case]`` and ``doc["phases"]``), and list its targets in :data:`TARGETS` with
+that phase name in ``phases``.
 """
 
 from __future__ import annotations
@@ -54,6 +66,7 @@ import threading  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable, Iterator  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
+from functools import partial  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -79,21 +92,54 @@ SCANS: dict[str, tuple[str, str]] = {
 DISTURBED_CORES = 0.25
 MIB = 1 << 20
 
-#: The issue's targets: (name, measured key path, comparison, bound).
-TARGETS: tuple[tuple[str, str, str, float], ...] = (
-    ("OS1-64 default profile, 1 worker, p50 (ms)", "http.os1_default.latency_ms.p50", "<=", 35),
-    ("OS1-64 default profile, 1 worker, p99 (ms)", "http.os1_default.latency_ms.p99", "<=", 70),
-    ("OS1-64 mode-table path, 1 worker, p50 (ms)", "http.os1_modes.latency_ms.p50", "<=", 25),
-    ("VLP-32C default profile, 1 worker, p50 (ms)", "http.vlp_default.latency_ms.p50", "<=", 40),
+#: Exit statuses of :func:`main` (2 is argparse's usage error).
+EXIT_PASS, EXIT_FAIL, EXIT_DISTURBED = 0, 1, 3
+#: How many times a disturbed phase is measured again before the run gives up on it.
+DEFAULT_RETRIES = 2
+#: Seconds to wait before measuring a disturbed phase again: foreign load on the shared
+#: machine comes in bursts (another engineer's test run), and waiting lets a burst pass.
+DEFAULT_RETRY_WAIT_S = 10.0
+
+
+@dataclass(frozen=True)
+class Target:
+    """One of the issue's targets: ``value(key) op bound``.
+
+    ``phases`` are the phases (``"<section>.<case>"``) the value is computed from: the check
+    counts only when each of them ran undisturbed. A latency measured under foreign load says
+    nothing about our code, and a ratio to the reference is even wrong-way round (other jobs
+    slow the reference's threads more than our path, so the speed-up *improves* under load).
+    """
+
+    name: str
+    key: str
+    op: str  # "<=" or ">="
+    bound: float
+    phases: tuple[str, ...] = ()
+
+
+#: The issue's targets.
+TARGETS: tuple[Target, ...] = (
+    Target("OS1-64 default profile, 1 worker, p50 (ms)", "http.os1_default.latency_ms.p50",
+           "<=", 35, ("http.os1_default",)),
+    Target("OS1-64 default profile, 1 worker, p99 (ms)", "http.os1_default.latency_ms.p99",
+           "<=", 70, ("http.os1_default",)),
+    Target("OS1-64 mode-table path, 1 worker, p50 (ms)", "http.os1_modes.latency_ms.p50",
+           "<=", 25, ("http.os1_modes",)),
+    Target("VLP-32C default profile, 1 worker, p50 (ms)", "http.vlp_default.latency_ms.p50",
+           "<=", 40, ("http.vlp_default",)),
     # One core each: the worker runs on one core, so does the 1-thread reference; the 2-thread
     # reference (both cores) is reported beside it.
     # Like for like: the reference workload is a computation on the decoded scan in one
     # process, so it is compared with our in-process decode -> labels on the same core (the
     # ratio to our HTTP p50, which adds the transport the reference never pays, is reported too).
-    ("speed-up over the 1-core reference, OS1-64, in-process", "speedup.os1_inprocess_vs_1thread",
-     ">=", 8),
-    ("2 workers x 4 clients, OS1-64 scans/s", "http.os1_concurrent.scans_per_s", ">=", 50),
-    ("peak RSS per worker (MiB)", "rss_mib_max", "<=", 400),
+    Target("speed-up over the 1-core reference, OS1-64, in-process",
+           "speedup.os1_inprocess_vs_1thread", ">=", 8,
+           ("inprocess.os1_default", "reference.os1_1t")),
+    Target("2 workers x 4 clients, OS1-64 scans/s", "http.os1_concurrent.scans_per_s",
+           ">=", 50, ("http.os1_concurrent",)),
+    # Peak memory, not time: other jobs on the machine do not change it.
+    Target("peak RSS per worker (MiB)", "rss_mib_max", "<=", 400),
 )
 
 
@@ -198,41 +244,96 @@ class LoadMeter:
         into["disturbed"] = foreign > DISTURBED_CORES
 
 
+class PhaseRunner:
+    """Runs the benchmark's phases, again while they are disturbed, and records them.
+
+    ``run(name, measure)`` calls ``measure()`` (a dict with the :meth:`LoadMeter.phase`
+    fields) up to ``1 + retries`` times, waiting ``wait_s`` before each retry, and stops at
+    the first undisturbed attempt. When every attempt was disturbed it keeps the least
+    disturbed one, still flagged. The kept result goes to ``doc[section][case]`` for a name
+    ``"<section>.<case>"``, with ``attempts`` (the foreign cores of every attempt), and a
+    summary to ``doc["phases"][name]``, which :func:`check_targets` and :func:`verdict` read.
+    """
+
+    def __init__(self, doc: dict[str, Any], retries: int = DEFAULT_RETRIES,
+                 wait_s: float = DEFAULT_RETRY_WAIT_S,
+                 sleep: Callable[[float], None] = time.sleep,
+                 log: Callable[[str], None] = print) -> None:
+        if retries < 0 or wait_s < 0:
+            raise ValueError("retries and wait_s must be non-negative")
+        self.doc, self.retries, self.wait_s = doc, retries, wait_s
+        self.sleep, self.log = sleep, log
+
+    def run(self, name: str, measure: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+        section, dot, case = name.partition(".")
+        if not (section and dot and case):
+            raise ValueError(f"phase names are '<section>.<case>', got {name!r}")
+        attempts: list[float] = []
+        kept: dict[str, Any] | None = None
+        for attempt in range(1, self.retries + 2):
+            res = measure()
+            foreign = float(res["foreign_cores"])
+            attempts.append(foreign)
+            if kept is None or not res["disturbed"] or foreign < kept["foreign_cores"]:
+                kept = res
+            if not res["disturbed"]:
+                break
+            if attempt <= self.retries:
+                self.log(f"{name}: disturbed (other processes used {foreign:.2f} cores > "
+                         f"{DISTURBED_CORES}); measuring it again in {self.wait_s:g} s "
+                         f"(attempt {attempt + 1} of {self.retries + 1})")
+                self.sleep(self.wait_s)
+            else:
+                self.log(f"{name}: still disturbed after {attempt} attempts (foreign cores "
+                         f"{', '.join(f'{a:.2f}' for a in attempts)})")
+        assert kept is not None  # the loop runs at least once
+        kept["attempts"] = attempts
+        self.doc.setdefault(section, {})[case] = kept
+        self.doc.setdefault("phases", {})[name] = {
+            "disturbed": bool(kept["disturbed"]),
+            "foreign_cores": kept["foreign_cores"],
+            "attempts": len(attempts),
+        }
+        return kept
+
+
 def inprocess(
-    files: dict[str, bytes], version: int | None, body: bytes, repeat: int, warm: int = 3
+    files: dict[str, bytes], version: int | None, body: bytes, repeat: int, meter: LoadMeter,
+    warm: int = 3,
 ) -> dict[str, Any]:
-    """Per-stage medians (ms) of decode -> segment -> encode in this process, and the labels."""
+    """Per-stage medians (ms) of decode -> segment -> encode in this process, the labels and
+    the load during the measured runs (the speed-up target divides by this total)."""
     seg = Segmenter.from_files(files, version=version, threads=1)
+    out: dict[str, Any] = {"repeat": repeat}
     samples = []
-    labels = np.empty(0, dtype=np.uint32)
-    for i in range(warm + repeat):
-        t0 = time.perf_counter()
-        scan = decode_scan(body, OCTET)
-        t1 = time.perf_counter()
-        res = seg.segment(scan)
-        t2 = time.perf_counter()
-        out = res.labels.astype("<u4", copy=False).tobytes()
-        t3 = time.perf_counter()
-        if i < warm:
-            continue
-        labels = res.labels
-        samples.append(
-            {
-                "decode": (t1 - t0) * 1e3,
-                **res.features.timing_ms,
-                "encode": (t3 - t2) * 1e3,
-                "total": (t3 - t0) * 1e3,
-            }
-        )
-        del out
-    return {
-        "repeat": repeat,
-        "points": len(labels),
-        "classifier": seg.profile.classifier,
-        "intensity_scale": float(res.features.intensity_scale),
-        "stages_ms": median_stages(samples),
-        "labels": labels,
-    }
+    for _ in range(warm):
+        res = seg.segment(decode_scan(body, OCTET))
+    with meter.phase(out):
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            scan = decode_scan(body, OCTET)
+            t1 = time.perf_counter()
+            res = seg.segment(scan)
+            t2 = time.perf_counter()
+            encoded = res.labels.astype("<u4", copy=False).tobytes()
+            t3 = time.perf_counter()
+            samples.append(
+                {
+                    "decode": (t1 - t0) * 1e3,
+                    **res.features.timing_ms,
+                    "encode": (t3 - t2) * 1e3,
+                    "total": (t3 - t0) * 1e3,
+                }
+            )
+            del encoded
+    out.update(
+        points=len(res.labels),
+        classifier=seg.profile.classifier,
+        intensity_scale=float(res.features.intensity_scale),
+        stages_ms=median_stages(samples),
+        labels=res.labels,
+    )
+    return out
 
 
 # ---------------------------------------------------------------------------- stores
@@ -472,14 +573,59 @@ def lookup(doc: dict[str, Any], path: str) -> Any:
     return cur
 
 
-def check_targets(doc: dict[str, Any]) -> list[dict[str, Any]]:
+def check_targets(doc: dict[str, Any],
+                  targets: tuple[Target, ...] = TARGETS) -> list[dict[str, Any]]:
+    """Each target's value and status: ``PASS``; ``FAIL`` (missed on undisturbed measurements,
+    or not measured at all); ``DISTURBED`` (a phase it reads was disturbed or never recorded
+    in ``doc["phases"]``: the value proves nothing, whichever side of the bound it is on).
+    ``pass`` is true for ``PASS`` only."""
+    phases = doc.get("phases", {})
     out = []
-    for name, path, op, bound in TARGETS:
-        value = lookup(doc, path)
-        ok = value is not None and (value <= bound if op == "<=" else value >= bound)
-        out.append({"target": name, "key": path, "op": op, "bound": bound, "value": value,
-                    "pass": bool(ok)})
+    for t in targets:
+        value = lookup(doc, t.key)
+        met = value is not None and (value <= t.bound if t.op == "<=" else value >= t.bound)
+        unsure = [p for p in t.phases if phases.get(p, {}).get("disturbed", True)]
+        if value is None:
+            status = "FAIL"
+        elif unsure:
+            status = "DISTURBED"
+        else:
+            status = "PASS" if met else "FAIL"
+        out.append({"target": t.name, "key": t.key, "op": t.op, "bound": t.bound,
+                    "value": value, "met": bool(met), "status": status,
+                    "disturbed_phases": unsure, "pass": status == "PASS"})
     return out
+
+
+def verdict(doc: dict[str, Any]) -> tuple[int, list[str]]:
+    """The run's exit status and the lines that say why (``doc["targets"]`` is checked)."""
+    failed = [t for t in doc["targets"] if t["status"] == "FAIL"]
+    unsure = [t for t in doc["targets"] if t["status"] == "DISTURBED"]
+    phases = doc.get("phases", {})
+    disturbed = [n for n, p in phases.items() if p["disturbed"]]
+    lines = []
+    for t in failed:
+        lines.append(f"FAIL: {t['target']}: {_fmt(t['value'])} {t['op']} {t['bound']} missed")
+    if not doc.get("labels_match_inprocess", True):
+        lines.append("FAIL: the labels over HTTP differ from the in-process labels")
+    for n in disturbed:
+        p = phases[n]
+        lines.append(f"DISTURBED: phase {n}: other processes used {p['foreign_cores']:.2f} "
+                     f"cores (> {DISTURBED_CORES}) in each of {p['attempts']} attempt(s)")
+    for t in unsure:
+        side = "meets" if t["met"] else "misses"
+        lines.append(f"NOT CHECKED: {t['target']} (reads disturbed "
+                     f"{', '.join(t['disturbed_phases'])}; measured {_fmt(t['value'])}, "
+                     f"which {side} {t['op']} {t['bound']})")
+    if failed or not doc.get("labels_match_inprocess", True):
+        return EXIT_FAIL, ["RESULT: FAIL", *lines]
+    if disturbed:
+        return EXIT_DISTURBED, [
+            "RESULT: DISTURBED (no target failed, but other processes loaded the machine during "
+            "the phases below even after retries: run it again on a quieter machine)", *lines]
+    retried = sum(p["attempts"] - 1 for p in phases.values())
+    return EXIT_PASS, [f"RESULT: PASS (every target met, no phase disturbed; {retried} "
+                       "disturbed attempt(s) measured again)"]
 
 
 def _fmt(v: Any, nd: int = 1) -> str:
@@ -488,6 +634,12 @@ def _fmt(v: Any, nd: int = 1) -> str:
     if isinstance(v, float):
         return f"{v:.{nd}f}"
     return str(v)
+
+
+def _flag(res: dict[str, Any]) -> str:
+    """`` *`` for a disturbed phase, ``(n)`` when it took n attempts."""
+    n = len(res.get("attempts", ()))
+    return (" *" if res.get("disturbed") else "") + (f" ({n})" if n > 1 else "")
 
 
 def table(doc: dict[str, Any]) -> str:
@@ -507,7 +659,7 @@ def table(doc: dict[str, Any]) -> str:
     ]
     for key, res in doc["http"].items():
         lat = res["latency_ms"]
-        flag = " *" if res.get("disturbed") else ""
+        flag = _flag(res)
         lines.append(
             f"{key:<16}{res['workers']:>8}{res['clients']:>8}{res['requests']:>9}"
             f"{_fmt(lat['p50']):>9}{_fmt(lat['p99']):>9}{_fmt(res['scans_per_s']):>9}"
@@ -515,7 +667,7 @@ def table(doc: dict[str, Any]) -> str:
             f"{_fmt(res.get('foreign_cores'), 2):>9}{flag}"
         )
     lines.append("cpu ms: worker CPU per request (all its threads); foreign: cores used by other "
-                 "processes during the phase")
+                 "processes during the phase; (n): measured n times, disturbed before")
     over = {k: v["http_overhead_ms"]["p50"] for k, v in doc["http"].items()
             if "http_overhead_ms" in v}
     lines.append("HTTP overhead p50 (latency - server decode+pipeline+encode, ms): " + ", ".join(
@@ -531,6 +683,9 @@ def table(doc: dict[str, Any]) -> str:
     for s in stages:
         lines.append(f"{s:<14}" + "".join(
             f"{_fmt(doc['inprocess'][c]['stages_ms'].get(s), 2):>16}" for c in cases))
+    lines.append(f"{'foreign':<14}" + "".join(
+        f"{_fmt(doc['inprocess'][c].get('foreign_cores'), 2) + _flag(doc['inprocess'][c]):>16}"
+        for c in cases))
     lines += ["", "reference workload (open3d KD-tree normals r=0.3 m/10 nn + α net on every "
               "return + nearest mode), median ms"]
     for key, res in doc["reference"].items():
@@ -538,7 +693,7 @@ def table(doc: dict[str, Any]) -> str:
         lines.append(
             f"{key:<10} {res['points_with_return']:>7} pts  total {res['total_ms']['p50']:7.1f}"
             f"  normals {st['normals']:7.1f}  alpha {st['alpha']:6.1f}"
-            f"  foreign {res.get('foreign_cores', 0):.2f}{' *' if res.get('disturbed') else ''}"
+            f"  foreign {res.get('foreign_cores', 0):.2f}{_flag(res)}"
         )
     sp = doc["speedup"]
     lines.append(f"speed-up OS1-64 (reference p50 / our in-process total, like for like): vs 1 "
@@ -549,95 +704,83 @@ def table(doc: dict[str, Any]) -> str:
                  f"vs the faster {sp['os1_vs_best']:.1f}x")
     lines += ["", "targets"]
     for t in doc["targets"]:
-        lines.append(f"  [{'PASS' if t['pass'] else 'FAIL'}] {t['target']}: "
-                     f"{_fmt(t['value'])} {t['op']} {t['bound']}")
-    if any(r.get("disturbed") for r in [*doc["http"].values(), *doc["reference"].values()]):
-        lines.append(f"  * other processes used > {DISTURBED_CORES} core during that phase: "
-                     "the number may be disturbed")
+        lines.append(f"  [{t['status']}] {t['target']}: {_fmt(t['value'])} {t['op']} {t['bound']}")
+    if any(p["disturbed"] for p in doc.get("phases", {}).values()):
+        lines.append(f"  * other processes used > {DISTURBED_CORES} core during that phase, "
+                     "in every attempt: its numbers do not count")
     lines.append(f"labels over HTTP == in-process labels: {doc['labels_match_inprocess']}")
     return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------- main
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="lidarseg end-to-end benchmark")
-    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
-    ap.add_argument("--store", type=Path, default=REPO / "model_store")
-    ap.add_argument("--out", type=Path, default=REPO / "bench" / "results.json")
-    ap.add_argument("--requests", type=int, default=300, help="sequential requests per case")
-    ap.add_argument("--per-client", type=int, default=100,
-                    help="requests per client in the concurrent case")
-    ap.add_argument("--clients", type=int, default=4)
-    ap.add_argument("--repeat", type=int, default=40, help="in-process repetitions")
-    ap.add_argument("--reference-repeat", type=int, default=15)
-    args = ap.parse_args(argv)
+def _own_pids(run: Running) -> list[int]:
+    """The processes whose CPU is ours during an HTTP phase: this one and the server's."""
+    return [os.getpid(), *run.all_pids()]
 
-    bodies = {}
-    for key, (rel, _) in SCANS.items():
-        path = args.data / rel
-        if not path.is_file():
-            raise SystemExit(f"missing scan {path}: pass --data pointing at the shared data")
-        bodies[key] = path.read_bytes()
 
-    doc: dict[str, Any] = {"machine": machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    with tempfile.TemporaryDirectory(prefix="lidarseg-bench-") as tmp:
-        work = Path(tmp)
-        stores = prepare_stores(args.store, work)
-        source = args.store.resolve()
-        shown = source.relative_to(REPO) if source.is_relative_to(REPO) else source
-        doc["stores"] = {"source": str(shown), "profiles": stores["profiles"],
-                         "modes_differs_from_default": stores["differ"]}
-        print("store:", json.dumps(doc["stores"]["profiles"]), flush=True)
+def measure_inprocess(runner: PhaseRunner, stores: dict[str, Any], bodies: dict[str, bytes],
+                      repeat: int) -> dict[str, np.ndarray]:
+    """Phases ``inprocess.<scan>_<variant>``; returns their labels (the HTTP phases' truth)."""
+    labels: dict[str, np.ndarray] = {}
+    meter = LoadMeter(lambda: [os.getpid()])
+    for variant in ("default", "modes"):
+        for key, (_, profile) in SCANS.items():
+            files, version = version_files(stores[variant], profile)
+            case = f"{key}_{variant}"
+            res = runner.run(f"inprocess.{case}", partial(
+                inprocess, files, version, bodies[key], repeat, meter))
+            labels[case] = res.pop("labels")
+            print(f"in-process {case}: {res['stages_ms']}", flush=True)
+    return labels
 
-        # In-process stages.
-        doc["inprocess"] = {}
-        labels_inproc: dict[str, np.ndarray] = {}
-        for variant in ("default", "modes"):
+
+def measure_http(runner: PhaseRunner, doc: dict[str, Any], stores: dict[str, Any],
+                 bodies: dict[str, bytes], truth: dict[str, np.ndarray], work: Path,
+                 args: argparse.Namespace) -> None:
+    """Phases ``http.<scan>_<variant>`` (1 worker) and ``http.<scan>_concurrent`` (2
+    workers), peak RSS per worker, and whether every HTTP answer had the in-process labels."""
+    doc["rss_mib"] = {}
+    match = True
+    for variant in ("default", "modes"):
+        with serve(stores[variant], 1, work) as run:
+            meter = LoadMeter(partial(_own_pids, run))
             for key, (_, profile) in SCANS.items():
-                files, version = version_files(stores[variant], profile)
-                res = inprocess(files, version, bodies[key], args.repeat)
-                labels_inproc[f"{key}_{variant}"] = res.pop("labels")
-                doc["inprocess"][f"{key}_{variant}"] = res
-                print(f"in-process {key}_{variant}: {res['stages_ms']}", flush=True)
+                if variant == "modes" and key == "vlp" and not stores["differ"]:
+                    continue
+                case = f"{key}_{variant}"
+                res = runner.run(f"http.{case}", partial(
+                    http_sequential, run, bodies[key], profile, args.requests, 10, meter))
+                match &= bool(np.array_equal(res.pop("_labels"), truth[case]))
+                print(f"http {case}: {res['latency_ms']}", flush=True)
+            doc["rss_mib"][f"{variant}_1w"] = [peak_rss_mib(p) for p in run.worker_pids()]
+    with serve(stores["default"], 2, work) as run:
+        meter = LoadMeter(partial(_own_pids, run))
+        for key, (_, profile) in SCANS.items():
+            res = runner.run(f"http.{key}_concurrent", partial(
+                http_concurrent, run, bodies[key], profile, args.clients, args.per_client,
+                meter))
+            print(f"http {key}_concurrent: {res['scans_per_s']} scans/s "
+                  f"{res['latency_ms']}", flush=True)
+        doc["rss_mib"]["default_2w"] = [peak_rss_mib(p) for p in run.worker_pids()]
+    doc["labels_match_inprocess"] = match
 
-        # HTTP.
-        doc["http"], doc["rss_mib"] = {}, {}
-        match = True
-        for variant in ("default", "modes"):
-            with serve(stores[variant], 1, work) as run:
-                meter = LoadMeter(lambda r=run: [os.getpid(), *r.all_pids()])
-                for key, (_, profile) in SCANS.items():
-                    if variant == "modes" and key == "vlp" and not stores["differ"]:
-                        continue
-                    res = http_sequential(run, bodies[key], profile, args.requests, 10, meter)
-                    got = res.pop("_labels")
-                    match &= bool(np.array_equal(got, labels_inproc[f"{key}_{variant}"]))
-                    doc["http"][f"{key}_{variant}"] = res
-                    print(f"http {key}_{variant}: {res['latency_ms']}", flush=True)
-                doc["rss_mib"][f"{variant}_1w"] = [peak_rss_mib(p) for p in run.worker_pids()]
-        with serve(stores["default"], 2, work) as run:
-            meter = LoadMeter(lambda r=run: [os.getpid(), *r.all_pids()])
-            for key, (_, profile) in SCANS.items():
-                res = http_concurrent(run, bodies[key], profile, args.clients, args.per_client,
-                                      meter)
-                doc["http"][f"{key}_concurrent"] = res
-                print(f"http {key}_concurrent: {res['scans_per_s']} scans/s "
-                      f"{res['latency_ms']}", flush=True)
-            doc["rss_mib"]["default_2w"] = [peak_rss_mib(p) for p in run.worker_pids()]
-        doc["labels_match_inprocess"] = match
 
-        # Reference.
-        doc["reference"] = {}
-        meter = LoadMeter(lambda: [os.getpid()])
-        for key, (rel, profile) in SCANS.items():
-            vdir = Path(stores["default"]) / profile / str(stores["profiles"][profile]["version"])
-            scale = doc["inprocess"][f"{key}_default"]["intensity_scale"]
-            for threads in (1, 2):
-                res = reference(args.data / rel, vdir, scale, threads, args.reference_repeat,
-                                meter)
-                doc["reference"][f"{key}_{threads}t"] = res
-                print(f"reference {key} {threads} thread(s): {res['total_ms']}", flush=True)
+def measure_reference(runner: PhaseRunner, doc: dict[str, Any], stores: dict[str, Any],
+                      args: argparse.Namespace) -> None:
+    """Phases ``reference.<scan>_<threads>t``: the reference workload with 1 and 2 threads."""
+    meter = LoadMeter(lambda: [os.getpid()])
+    for key, (rel, profile) in SCANS.items():
+        vdir = Path(stores["default"]) / profile / str(stores["profiles"][profile]["version"])
+        scale = doc["inprocess"][f"{key}_default"]["intensity_scale"]
+        for threads in (1, 2):
+            res = runner.run(f"reference.{key}_{threads}t", partial(
+                reference, args.data / rel, vdir, scale, threads, args.reference_repeat,
+                meter))
+            print(f"reference {key} {threads} thread(s): {res['total_ms']}", flush=True)
 
+
+def derive(doc: dict[str, Any]) -> None:
+    """Speed-ups and the largest peak RSS from the phases' measurements."""
     ours = doc["http"]["os1_default"]["latency_ms"]["p50"]
     r1 = doc["reference"]["os1_1t"]["total_ms"]["p50"]
     r2 = doc["reference"]["os1_2t"]["total_ms"]["p50"]
@@ -654,14 +797,63 @@ def main(argv: list[str] | None = None) -> int:
             / doc["http"]["vlp_default"]["latency_ms"]["p50"], 2),
     }
     doc["rss_mib_max"] = max(x for v in doc["rss_mib"].values() for x in v)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs every phase, writes ``--out`` and returns the exit status (see the module doc)."""
+    ap = argparse.ArgumentParser(description="lidarseg end-to-end benchmark")
+    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
+    ap.add_argument("--store", type=Path, default=REPO / "model_store")
+    ap.add_argument("--out", type=Path, default=REPO / "bench" / "results.json")
+    ap.add_argument("--requests", type=int, default=300, help="sequential requests per case")
+    ap.add_argument("--per-client", type=int, default=100,
+                    help="requests per client in the concurrent case")
+    ap.add_argument("--clients", type=int, default=4)
+    ap.add_argument("--repeat", type=int, default=40, help="in-process repetitions")
+    ap.add_argument("--reference-repeat", type=int, default=15)
+    ap.add_argument("--retries", type=int, default=DEFAULT_RETRIES,
+                    help="how many times a disturbed phase is measured again")
+    ap.add_argument("--retry-wait", type=float, default=DEFAULT_RETRY_WAIT_S,
+                    help="seconds to wait before measuring a disturbed phase again")
+    args = ap.parse_args(argv)
+    if args.retries < 0 or args.retry_wait < 0:
+        ap.error("--retries and --retry-wait must be non-negative")
+
+    bodies = {}
+    for key, (rel, _) in SCANS.items():
+        path = args.data / rel
+        if not path.is_file():
+            raise SystemExit(f"missing scan {path}: pass --data pointing at the shared data")
+        bodies[key] = path.read_bytes()
+
+    doc: dict[str, Any] = {"machine": machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                           "retries": args.retries, "retry_wait_s": args.retry_wait}
+    runner = PhaseRunner(doc, args.retries, args.retry_wait,
+                         log=lambda msg: print(msg, flush=True))
+    with tempfile.TemporaryDirectory(prefix="lidarseg-bench-") as tmp:
+        work = Path(tmp)
+        stores = prepare_stores(args.store, work)
+        source = args.store.resolve()
+        shown = source.relative_to(REPO) if source.is_relative_to(REPO) else source
+        doc["stores"] = {"source": str(shown), "profiles": stores["profiles"],
+                         "modes_differs_from_default": stores["differ"]}
+        print("store:", json.dumps(doc["stores"]["profiles"]), flush=True)
+        truth = measure_inprocess(runner, stores, bodies, args.repeat)
+        measure_http(runner, doc, stores, bodies, truth, work, args)
+        measure_reference(runner, doc, stores, args)
+
+    derive(doc)
     doc["machine"]["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
     doc["targets"] = check_targets(doc)
+    status, why = verdict(doc)
+    doc["result"] = {"exit_status": status, "lines": why}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2) + "\n")
     print()
     print(table(doc))
-    print(f"\nwritten {args.out}")
-    return 0
+    print(f"\nwritten {args.out}\n")
+    print("\n".join(why))
+    return status
 
 
 if __name__ == "__main__":
