@@ -37,7 +37,7 @@ def test_duplicated_surface_points_share_the_normal_of_their_site() -> None:
     base = _plane(3000)
     xyz = np.vstack([base, base, base + np.float32(1e-4)])  # copies and sub-mm near-copies
     n, ok = unorganised_normals(xyz, np.ones(len(xyz), bool), 0.5, 16)
-    n1, ok1 = unorganised_normals(base, np.ones(len(base), bool), 0.5, 16)
+    _, ok1 = unorganised_normals(base, np.ones(len(base), bool), 0.5, 16)
     assert ok.mean() > 0.99 and ok1.mean() > 0.99
     np.testing.assert_array_equal(n[:3000], n[3000:6000])
     # A near-copy shares its original's site unless a 1 mm cell boundary runs between them.
