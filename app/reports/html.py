@@ -4,6 +4,11 @@
 the server answers); ``images="files"`` refers to ``<key>.png`` files written beside
 ``index.html`` (:func:`write_report`, the CLI's ``--report DIR``). No script, no external
 resource: the page works offline.
+
+The served page has two parts. Everything drawn from the version's own files (immutable once
+published) is :class:`VersionPage`, rendered once and cached by the server; the *live* part —
+the active badge and the list of versions, which change with every activation, rollback or
+refit — is :func:`live_html`, rendered on every request into the page's :data:`LIVE_SLOT`.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import html
 import json
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -44,7 +50,12 @@ figcaption{font-size:12.5px;color:#4a545e;margin-top:6px}
  vertical-align:-1px}
 pre{background:#f6f8fa;padding:8px;overflow:auto;max-height:480px;font-size:12px}
 .note{color:#4a545e;font-size:12.5px}
+.badge{display:inline-block;border-radius:4px;padding:1px 8px;font-size:12.5px;
+ background:#57606a;color:#fff}.badge.active{background:#1a7f37}
 """
+
+#: Where the live part (:func:`live_html`) goes in a :class:`VersionPage`.
+LIVE_SLOT = "<!--lidarseg:live-->"
 
 
 def _e(v: Any) -> str:
@@ -91,7 +102,7 @@ def _overview(c: VersionContent) -> str:
     r, p = c.report, c.profile
     rows: list[tuple[str, str]] = [
         ("profile", _e(c.name)),
-        ("version", _e(c.version) + (" (active)" if c.active else "")),
+        ("version", _e(c.version)),
         ("kind", _e(r.get("kind", "–"))),
         ("sensor", _e(p.get("sensor_model", "–"))),
         ("intensity units", _e(p.get("intensity_units", "–"))),
@@ -246,6 +257,73 @@ def _raw_json(report: Mapping[str, Any]) -> str:
            "</section>"
 
 
+def live_html(name: str, version: int, *, active: bool | None,
+              active_version: int | None = None, versions: Sequence[int] = (),
+              links: bool = True) -> str:
+    """The part of the page that changes without the version changing: the active badge and,
+    with ``links``, the links to the viewer, the JSON report and the other versions.
+
+    ``active``: whether ``version`` is the profile's active version (None: unknown, no badge);
+    ``active_version`` names the one that is, when it is another.
+    """
+    badge = ""
+    if active is True:
+        badge = '<span class="badge active" id="active-badge">active</span>'
+    elif active is False:
+        which = f": v{active_version} is" if active_version is not None else ""
+        badge = f'<span class="badge" id="active-badge">not active{which}</span>'
+    nav = ""
+    if links:
+        others = " ".join(
+            f'<a href="/profiles/{_e(name)}/{v}/report">v{v}</a>' if v != version
+            else f"<b>v{v}</b>" for v in versions
+        )
+        nav = (f'<a href="/">viewer</a> · <a href="/profiles/{_e(name)}/versions/'
+               f'{version}/report">report.json</a>' + (f" · versions: {others}" if others
+                                                       else ""))
+    parts = [p for p in (badge, nav) if p]
+    return f'<p id="live">{" · ".join(parts)}</p>' if parts else ""
+
+
+@dataclass(frozen=True)
+class VersionPage:
+    """A version's page without its live part: a function of the version's files only."""
+
+    name: str
+    version: int
+    html: str  # holds LIVE_SLOT once
+
+    def with_live(self, *, active: bool | None, active_version: int | None = None,
+                  versions: Sequence[int] = (), links: bool = True) -> str:
+        """The whole page, with the live part as of now."""
+        return self.html.replace(LIVE_SLOT, live_html(
+            self.name, self.version, active=active, active_version=active_version,
+            versions=versions, links=links), 1)
+
+
+def render_page(content: VersionContent, plots: Sequence[Plot] | None = None, *,
+                images: ImageMode = "inline") -> VersionPage:
+    """The page of ``content`` without its live part (``content.active`` and
+    ``content.versions`` are not read)."""
+    if plots is None:
+        plots = render_plots(content)
+    c = content
+    figs = "".join(_figure_html(p, images) for p in plots)
+    sections = "".join(s for s in (_overview(c), _alpha_section(c), _modes_section(c),
+                                   _q_section(c), _validation_section(c)) if s)
+    html_text = (
+        "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+        "<meta name=\"viewport\" content=\"width=device-width,initial-scale=1\">"
+        f"<title>{_e(c.name)} v{c.version} — calibration report</title>"
+        f"<style>{_CSS}</style></head><body>"
+        f"<header><h1>Calibration report: {_e(c.name)} version {c.version}</h1>"
+        f"<p>{_e(c.report.get('kind', ''))}</p>{LIVE_SLOT}</header><main>"
+        f"<div class=\"grid\">{sections}</div>"
+        f"<div class=\"grid\">{figs}</div>{_raw_json(c.report)}</main></body></html>"
+    )
+    return VersionPage(c.name, c.version, html_text)
+
+
 def render_html(
     content: VersionContent,
     plots: Sequence[Plot] | None = None,
@@ -253,32 +331,10 @@ def render_html(
     images: ImageMode = "inline",
     links: bool = True,
 ) -> str:
-    """The whole page. ``links``: add links to the service (JSON report, viewer, versions)."""
-    if plots is None:
-        plots = render_plots(content)
-    c = content
-    nav = ""
-    if links:
-        others = " ".join(
-            f'<a href="/profiles/{_e(c.name)}/{v}/report">v{v}</a>' if v != c.version
-            else f"<b>v{v}</b>" for v in c.versions
-        )
-        nav = (f'<p><a href="/">viewer</a> · <a href="/profiles/{_e(c.name)}/versions/'
-               f'{c.version}/report">report.json</a>' + (f" · versions: {others}" if others
-                                                         else "") + "</p>")
-    figs = "".join(_figure_html(p, images) for p in plots)
-    sections = "".join(s for s in (_overview(c), _alpha_section(c), _modes_section(c),
-                                   _q_section(c), _validation_section(c)) if s)
-    return (
-        "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">"
-        "<meta name=\"viewport\" content=\"width=device-width,initial-scale=1\">"
-        f"<title>{_e(c.name)} v{c.version} — calibration report</title>"
-        f"<style>{_CSS}</style></head><body>"
-        f"<header><h1>Calibration report: {_e(c.name)} version {c.version}</h1>"
-        f"<p>{_e(c.report.get('kind', ''))}</p>{nav}</header><main>"
-        f"<div class=\"grid\">{sections}</div>"
-        f"<div class=\"grid\">{figs}</div>{_raw_json(c.report)}</main></body></html>"
-    )
+    """The whole page, live part from ``content.active`` / ``content.versions``. ``links``: add
+    links to the service (JSON report, viewer, versions)."""
+    return render_page(content, plots, images=images).with_live(
+        active=content.active, versions=content.versions, links=links)
 
 
 def write_report(directory: str | Path, content: VersionContent) -> Path:
@@ -294,14 +350,6 @@ def write_report(directory: str | Path, content: VersionContent) -> Path:
     return index
 
 
-def render_version_report(
-    name: str,
-    version: int,
-    files: Mapping[str, bytes],
-    *,
-    active: bool | None = None,
-    versions: list[int] | None = None,
-) -> str:
-    """The served page of one stored version (images inline)."""
-    content = VersionContent.from_files(name, version, files, active=active, versions=versions)
-    return render_html(content, images="inline", links=True)
+def render_version_page(name: str, version: int, files: Mapping[str, bytes]) -> VersionPage:
+    """The served page of one stored version (images inline), without its live part."""
+    return render_page(VersionContent.from_files(name, version, files), images="inline")

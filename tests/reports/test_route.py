@@ -5,7 +5,6 @@ from __future__ import annotations
 import base64
 import re
 import shutil
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,7 +14,7 @@ from fastapi.testclient import TestClient
 from app.api.routes.reports import CACHE
 from app.main import create_app
 from app.store import ModelStore
-from tests.api.helpers import OUSTER, VELODYNE, assert_error, make_settings
+from tests.api.helpers import OUSTER, TOKEN, VELODYNE, assert_error, make_settings
 from tests.reports.conftest import SmallFit
 from tests.reports.helpers import decode_png
 
@@ -55,11 +54,72 @@ def test_report_page_of_a_fitted_version(client: TestClient, small_fit: SmallFit
 def test_pages_are_rendered_once_per_version(client: TestClient) -> None:
     client.get(f"/profiles/{OUSTER}/2/report")
     before = CACHE.renders
-    t0 = time.perf_counter()
     again = client.get(f"/profiles/{OUSTER}/2/report")
-    elapsed = time.perf_counter() - t0
-    assert again.status_code == 200 and CACHE.renders == before
-    assert elapsed < 0.5  # from memory, no matplotlib
+    assert again.status_code == 200 and CACHE.renders == before  # from memory, no matplotlib
+
+
+def _badge(page: str) -> str:
+    return page.split('id="active-badge">')[1].split("</span>")[0]
+
+
+def _admin_activate(client: TestClient, version: int) -> None:
+    resp = client.post(f"/profiles/{OUSTER}/activate", params={"version": version},
+                       headers={"Authorization": f"Bearer {TOKEN}"})
+    assert resp.status_code == 200, resp.text
+
+
+def test_the_active_badge_and_versions_follow_activation_and_rollback(
+        client: TestClient, small_fit: SmallFit) -> None:
+    """The cached part is the version's; badge and version list are read on every request."""
+    url = f"/profiles/{OUSTER}/2/report"
+    assert _badge(client.get(url).text) == "not active: v1 is"
+    assert _badge(client.get(f"/profiles/{OUSTER}/1/report").text) == "active"
+    renders = CACHE.renders  # both pages are cached now
+    try:
+        _admin_activate(client, 2)
+        assert _badge(client.get(url).text) == "active"
+        assert _badge(client.get(f"/profiles/{OUSTER}/1/report").text) == "not active: v2 is"
+        _admin_activate(client, 1)  # the rollback
+        page = client.get(url).text
+        assert _badge(page) == "not active: v1 is"
+        assert CACHE.renders == renders  # neither page was rendered again
+        # a version published since shows up in the list of every cached page
+        store = ModelStore(client.app.state.settings.store)
+        new = store.publish(OUSTER, small_fit.files, activate=False)
+        page = client.get(url).text
+        assert f'href="/profiles/{OUSTER}/{new}/report">v{new}</a>' in page
+        assert CACHE.renders == renders
+        # only the live part changed: the rest of the page is the same bytes
+        assert page.split("</header>")[1] == client.get(url).text.split("</header>")[1]
+    finally:
+        _admin_activate(client, 1)
+
+
+def test_report_pages_are_revalidated_never_cached_for_long(client: TestClient) -> None:
+    url = f"/profiles/{OUSTER}/2/report"
+    resp = client.get(url)
+    h = resp.headers
+    assert h["cache-control"] == "no-cache"  # was "public, max-age=3600" with a stale badge
+    assert h["x-content-type-options"] == "nosniff"
+    csp = {d.split()[0]: d.split()[1:] for d in h["content-security-policy"].split("; ")}
+    assert csp["default-src"] == ["'none'"] and "script-src" not in csp  # no script at all
+    assert csp["img-src"] == ["data:"] and csp["frame-ancestors"] == ["'none'"]
+    etag = h["etag"]
+    again = client.get(url, headers={"If-None-Match": etag})
+    assert again.status_code == 304 and again.content == b"" and again.headers["etag"] == etag
+    assert again.headers["cache-control"] == "no-cache"
+    assert client.get(url, headers={"If-None-Match": f'"other", W/{etag}'}).status_code == 304
+    assert client.get(url, headers={"If-None-Match": '"other"'}).status_code == 200
+    try:
+        _admin_activate(client, 2)  # what the page shows changed: so does its validator
+        changed = client.get(url, headers={"If-None-Match": etag})
+        assert changed.status_code == 200 and changed.headers["etag"] != etag
+        assert _badge(changed.text) == "active"
+    finally:
+        _admin_activate(client, 1)
+    # errors stay JSON errors, with or without a validator
+    assert_error(client.get(f"/profiles/{OUSTER}/9/report", headers={"If-None-Match": "*"}),
+                 404)
 
 
 def test_a_version_with_a_bare_report_still_renders(client: TestClient) -> None:

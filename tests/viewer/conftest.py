@@ -88,18 +88,29 @@ def browser() -> Iterator[Any]:
 
 
 @pytest.fixture
-def page(browser: Any) -> Iterator[Any]:
-    """A fresh page (1600 x 1000) that fails the test on any script error."""
+def csp_violations() -> list[str]:
+    """Content-Security-Policy violations Chromium reports on the console of ``page``."""
+    return []
+
+
+@pytest.fixture
+def page(browser: Any, csp_violations: list[str]) -> Iterator[Any]:
+    """A fresh page (1600 x 1000) that fails the test on any script error or CSP violation
+    (the pages run under the policies the server sends; a test that provokes a violation
+    on purpose empties ``csp_violations``)."""
     context = browser.new_context(viewport={"width": 1600, "height": 1000},
                                   accept_downloads=True)
     pg = context.new_page()
     errors: list[str] = []
     pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.on("console", lambda m: csp_violations.append(m.text)
+          if "Content Security Policy" in m.text else None)
     try:
         yield pg
     finally:
         context.close()
     assert not errors, f"script errors in the page: {errors}"
+    assert not csp_violations, f"content security policy violations: {csp_violations}"
 
 
 @pytest.fixture(scope="package")

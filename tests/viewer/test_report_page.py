@@ -51,6 +51,7 @@ def test_report_page_renders_every_plot(page: Any, server: Server, screenshots: 
     version = version_with_plots(server)
     resp = page.goto(f"{server.url}/profiles/{OUSTER}/{version}/report")
     assert resp is not None and resp.status == 200
+    assert "default-src 'none'" in resp.headers["content-security-policy"]  # and no violation
     images = page.evaluate(IMAGES_JS)
     # intensity, calibrated, α, IoU (+ the confusion matrix once the fit records it)
     assert len(images) >= 4 and all(ok for _, ok, _, _ in images), images

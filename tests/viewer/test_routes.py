@@ -26,6 +26,19 @@ def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
         yield c
 
 
+def test_the_page_carries_a_content_security_policy(client: TestClient) -> None:
+    """Scripts from the app only (no inline script, no CDN), the app's own API only; the
+    browser tests run the page under it (``tests/viewer/conftest.py`` fails on a violation)."""
+    h = client.get("/").headers
+    assert h["x-content-type-options"] == "nosniff"
+    assert h["cache-control"] == "no-cache"
+    csp = {d.split()[0]: d.split()[1:] for d in h["content-security-policy"].split("; ")}
+    assert csp["default-src"] == ["'none'"]
+    assert csp["script-src"] == ["'self'"] and csp["connect-src"] == ["'self'"]
+    assert csp["frame-ancestors"] == ["'none'"] and csp["base-uri"] == ["'none'"]
+    assert client.head("/").headers["content-security-policy"] == h["content-security-policy"]
+
+
 @pytest.fixture(scope="module")
 def sim() -> SimulatedScan:
     return simulate(default_scene(), rows=64, cols=512, gain=OUSTER_LIKE_GAIN, quantize=True)
@@ -52,6 +65,7 @@ def test_the_page_and_every_asset_it_loads_are_served(client: TestClient) -> Non
         assert resp.status_code == 200, ref
         kind = "javascript" if ref.endswith(".js") else "css"
         assert kind in resp.headers["content-type"], (ref, resp.headers["content-type"])
+        assert resp.headers["x-content-type-options"] == "nosniff", ref
     # no way out of the static folder (app/static/../main.py is app/main.py)
     for raw in ("/static/%2e%2e/main.py", "/static/..%2Fmain.py", "/static/%2E%2E%2Fmain.py"):
         resp = client.get(str(client.base_url) + raw)

@@ -205,3 +205,23 @@ def test_errors_are_shown_not_thrown(page: Any, server: Server, tmp_path: Path) 
     other.write_text("hello")
     page.set_input_files("#file", str(other))
     assert re.search(r"unsupported file type", page.inner_text("#status"))
+
+
+def test_the_page_runs_under_its_content_security_policy(page: Any, server: Server,
+                                                         csp_violations: list[str]) -> None:
+    """The policy reaches the browser and is enforced: an injected inline script does not
+    run, a request to another origin is refused, and Chromium reports both."""
+    open_viewer(page, server)
+    assert page.evaluate("""() => {
+      const s = document.createElement("script");
+      s.textContent = "window.injected = true";
+      document.head.appendChild(s);
+      return window.injected === undefined;
+    }""")
+    refused = page.evaluate("""() => fetch("http://127.0.0.2:9/x").then(() => false,
+                                                                      () => true)""")
+    assert refused
+    page.wait_for_timeout(200)  # console messages arrive asynchronously
+    assert any("script-src" in v for v in csp_violations), csp_violations
+    assert any("connect-src" in v for v in csp_violations), csp_violations
+    csp_violations.clear()  # provoked on purpose

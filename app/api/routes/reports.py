@@ -1,10 +1,14 @@
 """``GET /profiles/{name}/{version}/report``: the calibration report of one version as HTML (open).
 
 The page is built from the version's own files (``report.json``, ``profile.json``,
-``modes.json``, ``q.json``) by :mod:`app.reports` and cached per (store, profile, version,
-checksums): versions are immutable, so a page is rendered once per worker process (about a
-second of matplotlib) and then served from memory. Name and version go through the store's
-validation (``[a-z0-9][a-z0-9-]*``, positive integers): nothing outside the model store is read.
+``modes.json``, ``q.json``) by :mod:`app.reports`. What depends on those files only — tables and
+plots, about a second of matplotlib — is cached per (store, profile, version, checksums), once
+per worker process: versions are immutable. The active badge and the version list change with
+every activation, rollback or refit, so they are read from the store and filled in on every
+request. The response is never cached for long: ``Cache-Control: no-cache`` with an ``ETag`` of
+everything the page shows (a browser revalidates and gets a 304 while nothing changed). Name and
+version go through the store's validation (``[a-z0-9][a-z0-9-]*``, positive integers): nothing
+outside the model store is read.
 """
 
 from __future__ import annotations
@@ -14,12 +18,14 @@ import threading
 from collections import OrderedDict
 from typing import Annotated
 
-from fastapi import APIRouter, Path
-from fastapi.responses import HTMLResponse
+from fastapi import APIRouter, Header, Path
+from fastapi.responses import HTMLResponse, Response
 
 from app.api.deps import ServiceDep
+from app.api.headers import REPORT_CSP, html_headers
 from app.api.schemas import error_responses
 from app.pipeline.segmenter import MODES_FILE, PROFILE_FILE, Q_FILE, REPORT_FILE
+from app.reports.html import VersionPage
 from app.service import LidarSegService
 from app.store import parse_version
 
@@ -28,9 +34,13 @@ router = APIRouter(tags=["reports"])
 #: The files a report page is drawn from (the α network is not needed).
 REPORT_INPUTS = (REPORT_FILE, PROFILE_FILE, MODES_FILE, Q_FILE)
 
+#: Revalidate on every use: the live part changes without the URL changing.
+REPORT_CACHE_CONTROL = "no-cache"
+
 
 class ReportCache:
-    """Rendered pages, least recently used first out; thread-safe; one render per key at a time.
+    """Rendered version pages (without their live part), least recently used first out;
+    thread-safe; one render per key at a time.
 
     Keys hold the version's checksums file digest, so a store rebuilt under the same version
     numbers (``make model-store``) can never serve a stale page.
@@ -38,16 +48,22 @@ class ReportCache:
 
     def __init__(self, max_pages: int = 32) -> None:
         self.max_pages = max_pages
-        self._pages: OrderedDict[tuple[str, str, int, str], str] = OrderedDict()
+        self._pages: OrderedDict[tuple[str, str, int, str], VersionPage] = OrderedDict()
         self._lock = threading.Lock()
         self._render_lock = threading.Lock()
         self.renders = 0
 
-    def page(self, service: LidarSegService, name: str, version: int) -> str:
-        """The page of ``name`` version ``version`` (NotFound / ModelLoadError from the store)."""
+    @staticmethod
+    def digest(service: LidarSegService, name: str, version: int) -> str:
+        """SHA-256 of the version's checksums (NotFound / ModelLoadError from the store)."""
+        sums = service.store.checksums(name, version)  # NotFound for unknown profiles / versions
+        return hashlib.sha256(repr(sorted(sums.items())).encode()).hexdigest()
+
+    def page(self, service: LidarSegService, name: str, version: int,
+             digest: str | None = None) -> VersionPage:
+        """The cached part of the page of ``name`` version ``version``."""
         store = service.store
-        sums = store.checksums(name, version)  # NotFound for unknown profiles / versions
-        digest = hashlib.sha256(repr(sorted(sums.items())).encode()).hexdigest()
+        digest = digest or self.digest(service, name, version)
         key = (str(store.root.resolve()), name, version, digest)
         with self._lock:
             if key in self._pages:
@@ -57,24 +73,36 @@ class ReportCache:
             with self._lock:
                 if key in self._pages:
                     return self._pages[key]
+            sums = store.checksums(name, version)
             files = {f: store.read_file(name, version, f) for f in REPORT_INPUTS if f in sums}
             # matplotlib is imported on the first report, not at start-up (~0.6 s per worker)
-            from app.reports.html import render_version_report
+            from app.reports.html import render_version_page
 
-            html = render_version_report(
-                name, version, files, active=store.active_version(name) == version,
-                versions=store.versions(name),
-            )
+            page = render_version_page(name, version, files)
             self.renders += 1
             with self._lock:
-                self._pages[key] = html
+                self._pages[key] = page
                 while len(self._pages) > self.max_pages:
                     self._pages.popitem(last=False)
-        return html
+        return page
 
 
 #: One cache per worker process.
 CACHE = ReportCache()
+
+
+def _etag(digest: str, active: int | None, versions: list[int]) -> str:
+    """A strong validator of everything the page shows: the version's files and the live part."""
+    shown = f"{digest}|{active}|{','.join(map(str, versions))}"
+    return '"' + hashlib.sha256(shown.encode()).hexdigest()[:32] + '"'
+
+
+def _matches(if_none_match: str | None, etag: str) -> bool:
+    """RFC 9110 If-None-Match: ``*`` or a list of (weak or strong) tags, weak comparison."""
+    if not if_none_match:
+        return False
+    tags = [t.strip().removeprefix("W/") for t in if_none_match.split(",")]
+    return "*" in tags or etag in tags
 
 
 @router.get(
@@ -84,6 +112,7 @@ CACHE = ReportCache()
     responses={
         200: {"description": "a self-contained HTML page (images inline)",
               "content": {"text/html": {"schema": {"type": "string"}}}},
+        304: {"description": "not modified (If-None-Match matched the page's ETag)"},
         **error_responses(404, 422, 503),
     },
 )
@@ -91,7 +120,18 @@ def report_page(
     name: Annotated[str, Path(description="profile name, e.g. ouster-os1-64")],
     version: Annotated[str, Path(description="positive integer")],
     service: ServiceDep,
-) -> HTMLResponse:
+    if_none_match: Annotated[str | None, Header(include_in_schema=False)] = None,
+) -> Response:
     # A sync route: FastAPI runs it in the threadpool, so rendering never blocks the event loop.
-    html = CACHE.page(service, name, parse_version(version))
-    return HTMLResponse(html, headers={"Cache-Control": "public, max-age=3600"})
+    v = parse_version(version)
+    digest = CACHE.digest(service, name, v)
+    # Live: read on every request (ACTIVE and the version folders), after the version exists.
+    active = service.store.active_version(name)
+    versions = service.store.versions(name)
+    etag = _etag(digest, active, versions)
+    headers = {**html_headers(REPORT_CSP, REPORT_CACHE_CONTROL), "ETag": etag}
+    if _matches(if_none_match, etag):
+        return Response(status_code=304, headers=headers)
+    page = CACHE.page(service, name, v, digest)
+    html = page.with_live(active=active == v, active_version=active, versions=versions)
+    return HTMLResponse(html, headers=headers)

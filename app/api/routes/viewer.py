@@ -15,7 +15,10 @@ from typing import Any
 from fastapi import APIRouter
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.responses import Response
+from starlette.types import Scope
 
+from app.api.headers import NOSNIFF, VIEWER_CSP, html_headers
 from app.reports.ontology import ontology_json
 
 #: The viewer's assets (shipped as package data, see pyproject's package-data).
@@ -29,7 +32,7 @@ def index() -> FileResponse:
     """The viewer page."""
     # no-cache: the page is tiny and must follow the assets of the running version.
     return FileResponse(STATIC_DIR / "index.html", media_type="text/html",
-                        headers={"Cache-Control": "no-cache"})
+                        headers=html_headers(VIEWER_CSP, "no-cache"))
 
 
 @router.get("/viewer/ontology", summary="RELLIS-3D class ids, names and colours (RGB 0-255)")
@@ -37,6 +40,16 @@ def ontology() -> dict[str, Any]:
     return ontology_json()
 
 
+class _NoSniffStaticFiles(StaticFiles):
+    """Static files with ``X-Content-Type-Options: nosniff``: a module script or stylesheet is
+    used only when served with its own type."""
+
+    async def get_response(self, path: str, scope: Scope) -> Response:
+        response = await super().get_response(path, scope)
+        response.headers.update(NOSNIFF)
+        return response
+
+
 def static_files() -> StaticFiles:
     """The ``/static`` mount of the viewer's assets."""
-    return StaticFiles(directory=STATIC_DIR)
+    return _NoSniffStaticFiles(directory=STATIC_DIR)
