@@ -34,6 +34,7 @@ from app.errors import (
     is_client_error,
 )
 from app.profiles import EgoBox
+from app.recordings.cli import add_profiles_parser, add_recording_arguments
 
 SCAN_EXTENSIONS = (".bin", ".npy", ".ply", ".pcd")
 
@@ -169,7 +170,12 @@ def _count(labels: np.ndarray) -> dict[str, int]:
 
 def cmd_segment(args: argparse.Namespace) -> int:
     from app.formats import write_labels
+    from app.recordings import is_recording
 
+    if is_recording(Path(args.scan)):  # pcap / osf / ROS bag: app/recordings/cli.py
+        from app.recordings.cli import segment_recording
+
+        return segment_recording(args)
     files = _scan_files(Path(args.scan))
     out = Path(args.out) if args.out else None
     many = len(files) > 1 or Path(args.scan).is_dir()
@@ -550,7 +556,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=1)
     s.set_defaults(func=cmd_serve)
 
-    s = sub.add_parser("segment", help="label a scan file (or a folder of them)")
+    s = sub.add_parser("segment", help="label a scan file, a folder of them, or a recording "
+                       "(.pcap + --meta, .osf, ROS bag)")
     s.add_argument("scan")
     s.add_argument("--sensor", default=None, help="profile name (default: picked from the scan)")
     s.add_argument("--out", help="FILE.label, or a folder when SCAN is a folder")
@@ -566,7 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ego-box", default=None,
                    help="the vehicle's own returns, labelled 0: x_min,x_max,y_min,y_max,z_min,"
                    "z_max in metres (sensor frame), or 'none' (default: the profile's box)")
+    add_recording_arguments(s)
     s.set_defaults(func=cmd_segment)
+    add_profiles_parser(sub)
 
     s = sub.add_parser("eval", help="per-class IoU against labels (paper protocol)")
     s.add_argument("--sensor", required=True)

@@ -28,6 +28,21 @@ class InvalidParameter(LidarSegError):
     """A parameter or an uploaded part is well-formed but not acceptable."""
 
 
+class NoMatchingProfile(InvalidParameter):
+    """No sensor profile matches a scan's structure (422); ``candidates`` say what each expects.
+
+    The HTTP body is ``{"error": str(e), "candidates": [...]}`` (see :attr:`details`).
+    """
+
+    def __init__(self, message: str, candidates: list[dict[str, object]]) -> None:
+        super().__init__(message)
+        self.candidates = candidates
+
+    @property
+    def details(self) -> dict[str, object]:
+        return {"candidates": self.candidates}
+
+
 class NotFound(LidarSegError):
     """Unknown sensor profile or version."""
 
@@ -46,6 +61,23 @@ class Conflict(LidarSegError):
 
 class NotReady(LidarSegError):
     """The service has not loaded its active profiles (yet)."""
+
+
+class Overloaded(NotReady):
+    """The scan would wait too long for the pipeline (503 with ``Retry-After``)."""
+
+    def __init__(self, message: str, retry_after_s: int = 1) -> None:
+        super().__init__(message)
+        #: Whole seconds for the ``Retry-After`` header (HTTP allows no fraction).
+        self.retry_after_s = max(1, int(retry_after_s))
+
+
+class ScanTooExpensive(InvalidParameter):
+    """The scan used more than its CPU budget and was abandoned (422)."""
+
+
+class RequestTimeout(LidarSegError):
+    """The client did not send its request (head or body) in time (408)."""
 
 
 class ModelLoadError(LidarSegError):
@@ -71,6 +103,7 @@ HTTP_STATUS: dict[type[LidarSegError], int] = {
     UnsupportedMediaType: 415,
     InvalidParameter: 422,
     NotReady: 503,
+    RequestTimeout: 408,
     ModelLoadError: 500,
     StoreWriteError: 507,
     NotFitted: 500,

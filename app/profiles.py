@@ -16,12 +16,13 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from app.errors import InvalidParameter
 from app.pipeline.kernels.points import box_members
 from app.scan import Grid, GridOrder
+from app.sensors.layout import BeamLayout
 
 #: RELLIS-3D semantic ids of the paper's five classes, in the paper's order.
 PAPER_CLASSES: dict[str, int] = {"grass": 3, "tree": 4, "person": 17, "bush": 19, "puddle": 31}
 CLASS_NAMES: dict[int, str] = {v: k for k, v in PAPER_CLASSES.items()}
 
-IntensityUnits = Literal["ouster-raw-counts", "velodyne-8bit"]
+IntensityUnits = Literal["ouster-raw-counts", "velodyne-8bit", "ouster-reflectivity-8bit"]
 
 
 class _Frozen(BaseModel):
@@ -139,6 +140,9 @@ class QModel(_Frozen):
 
     coefficients: list[float] = Field(min_length=1)
     domain: tuple[float, float]
+    #: Q(r) is divided by (r / 1 m) ** range_power (clamped r): 2 for an Ouster profile that
+    #: reads REFLECTIVITY, already range-compensated (app/sensors/ouster.py). 0: a polynomial.
+    range_power: float = Field(0.0, ge=0, le=4)
 
     @model_validator(mode="after")
     def _check_domain(self) -> QModel:
@@ -154,6 +158,8 @@ class QModel(_Frozen):
         lo, hi = self.domain
         x = (2.0 * np.clip(r, lo, hi) - (lo + hi)) / (hi - lo)
         q = np.polynomial.polynomial.polyval(x, np.asarray(self.coefficients, dtype=np.float64))
+        if self.range_power:
+            q = q / np.clip(r, lo, hi) ** self.range_power
         return np.maximum(q, 0.0).astype(np.float32)
 
 
@@ -184,6 +190,9 @@ class SensorProfile(_Frozen):
     classifier: Literal["modes", "fused"] = "modes"
     #: Returns from the vehicle itself, labelled 0 (None: no such region).
     ego_box: EgoBox | None = None
+    #: The beam structure this profile's sensor has (routing compares scans with it; None:
+    #: a version written before profiles carried one, see app/sensors/known.py).
+    layout: BeamLayout | None = None
 
     @model_validator(mode="after")
     def _check_ranges(self) -> SensorProfile:

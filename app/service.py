@@ -13,10 +13,16 @@ from typing import Any, Literal
 import numpy as np
 
 from app.config import Settings
-from app.errors import InvalidParameter, ModelLoadError, NotFound, PayloadTooLarge
+from app.errors import (
+    Conflict,
+    InvalidParameter,
+    ModelLoadError,
+    NotFound,
+    PayloadTooLarge,
+)
 from app.fitting.profile_fit import FittedVersion, refit_fused, refit_modes, refit_q
 from app.formats._common import quoted
-from app.pipeline.routing import RoutingDecision, route
+from app.pipeline.routing import RoutingDecision, check_explicit, route
 from app.pipeline.segmenter import (
     MODES_FILE,
     PROFILE_FILE,
@@ -110,10 +116,17 @@ class LidarSegService:
             # Impossible for every profile: must not sway the routing evidence either.
             widest = max((intensity_limit(p, intensity_scale) for p in profiles.values()),
                          default=np.inf)
-            decision = route(mask_impossible_intensity(scan, widest), profiles)
+            decision = route(mask_impossible_intensity(scan, widest), profiles,
+                             intensity_scale=intensity_scale)
+            seg = self.registry.get(decision.profile)
         else:
-            decision = RoutingDecision(sensor, "explicit")
-        seg = self.registry.get(decision.profile)
+            seg = self.registry.get(sensor)
+            # A scan that contradicts the named profile's beam layout or units is refused.
+            decision = check_explicit(
+                mask_impossible_intensity(scan, intensity_limit(seg.profile, intensity_scale)),
+                sensor, seg.profile, intensity_scale=intensity_scale)
+        if decision.grid is not None and scan.grid is None:
+            scan = scan.with_grid(decision.grid)  # e.g. an ouster-sdk (beam-major) frame
         scan = mask_impossible_intensity(scan, intensity_limit(seg.profile, intensity_scale))
         return seg.segment(scan, intensity_scale=intensity_scale, ego_box=ego_box), decision
 
@@ -271,3 +284,66 @@ class LidarSegService:
         self.registry.refresh()
         st = self.registry.state(name)
         return {"name": name, "active": st.active, "serving": st.loaded}
+
+    # ------------------------------------------------------------- onboarding
+    def create_profile(
+        self, name: str, base: str, *, ouster_metadata: Any = None,
+        velodyne_calibration: str | bytes | None = None,
+    ) -> dict[str, Any]:
+        """Register a new sensor: version 1 (active) of profile ``name`` from ``base``'s models.
+
+        Exactly one of ``ouster_metadata`` (the sensor's metadata JSON: text, bytes or the
+        parsed object, read by ouster-sdk) and ``velodyne_calibration`` (the ROS driver's YAML
+        text) describes the sensor (:mod:`app.sensors.onboarding`). Raises Conflict (409) for
+        an existing name, InvalidParameter (422) for bad metadata, a bad name or base; the
+        store is unchanged then.
+        """
+        from app.sensors.onboarding import CALIBRATION_FILE, METADATA_FILE, build_profile_files
+        from app.store import PROFILE_NAME
+
+        if not isinstance(name, str) or not PROFILE_NAME.fullmatch(name):
+            raise InvalidParameter(
+                "name must be 1-63 lower-case letters, digits and '-', starting with a letter "
+                f"or digit, got {quoted(str(name))}"
+            )
+        if (ouster_metadata is None) == (velodyne_calibration is None):
+            raise InvalidParameter(
+                "give exactly one of ouster_metadata (the sensor's metadata JSON) and "
+                "velodyne_calibration (the ROS driver's calibration YAML text)"
+            )
+        if self.store.has_profile(name):
+            raise Conflict(f"a profile named {name!r} already exists; choose another name")
+        if not isinstance(base, str) or not self.store.has_profile(base):
+            raise InvalidParameter(
+                f"'from' must name an existing profile to inherit models from, got "
+                f"{quoted(str(base))}; see GET /profiles"
+            )
+        st = self.registry.state(base)
+        base_version = st.loaded or st.active
+        if base_version is None:
+            raise InvalidParameter(f"profile {base!r} has no active version to inherit from")
+        base_files = self.store.verify(base, base_version)
+        if ouster_metadata is not None:
+            from app.sensors.ouster import layout_from_metadata
+
+            layout = layout_from_metadata(ouster_metadata)
+            raw = (json.dumps(ouster_metadata, indent=2).encode()
+                   if isinstance(ouster_metadata, dict) else
+                   ouster_metadata if isinstance(ouster_metadata, bytes)
+                   else str(ouster_metadata).encode())
+            source = (METADATA_FILE, raw)
+        else:
+            from app.sensors.velodyne import layout_from_calibration
+
+            assert velodyne_calibration is not None
+            layout = layout_from_calibration(velodyne_calibration)
+            raw = (velodyne_calibration if isinstance(velodyne_calibration, bytes)
+                   else velodyne_calibration.encode())
+            source = (CALIBRATION_FILE, raw)
+        files, report = build_profile_files(name, base, base_version, base_files, layout,
+                                            source_file=source)
+        version = self.store.publish(name, files, activate=True, new_profile=True)
+        self.registry.refresh()
+        return {"sensor": name, "version": version, "active": True, "from": base,
+                "base_version": base_version, "layout": layout.model_dump(mode="json"),
+                "report": report}

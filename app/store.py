@@ -193,11 +193,14 @@ class ModelStore:
         finally:
             os.close(fd)  # closing releases the flock
 
-    def publish(self, name: str, files: Mapping[str, bytes], *, activate: bool = False) -> int:
+    def publish(self, name: str, files: Mapping[str, bytes], *, activate: bool = False,
+                new_profile: bool = False) -> int:
         """Write a new immutable version of ``name`` and return its number.
 
         ``files`` maps file names to contents (``checksums.json`` is added). With ``activate``
-        the new version also becomes ACTIVE, under the same lock.
+        the new version also becomes ACTIVE, under the same lock. With ``new_profile`` the
+        profile must not exist yet (Conflict otherwise, checked under the lock, so two
+        concurrent registrations of one name cannot both succeed).
         Raises StoreWriteError when the disk refuses; nothing partial is left visible.
         """
         for fname in files:
@@ -206,6 +209,8 @@ class ModelStore:
         with self.lock(name):
             pdir = self._profile_dir(name)
             self._sweep_tmp(pdir)
+            if new_profile and self.versions(name):
+                raise Conflict(f"a profile named {name!r} already exists; choose another name")
             tmp = pdir / f"{_TMP_PREFIX}{uuid.uuid4().hex}"
             try:
                 tmp.mkdir()

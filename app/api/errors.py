@@ -35,9 +35,12 @@ def _request_id(request: Request) -> str:
 
 
 def error_response(
-    status: int, message: str, headers: dict[str, str] | None = None
+    status: int, message: str, headers: dict[str, str] | None = None,
+    details: dict[str, Any] | None = None,
 ) -> JSONResponse:
-    return JSONResponse({"error": message}, status_code=status, headers=headers)
+    """``{"error": message}``, plus ``details`` (e.g. routing ``candidates``) when given."""
+    return JSONResponse({"error": message, **(details or {})}, status_code=status,
+                        headers=headers)
 
 
 def _short(value: Any, limit: int = 40) -> str:
@@ -72,7 +75,9 @@ async def _domain_error(request: Request, exc: Exception) -> JSONResponse:
     headers = None
     if isinstance(exc, Unauthorized):
         headers = {"WWW-Authenticate": 'Bearer realm="lidarseg admin"'}
-    return error_response(status, str(exc), headers)
+    details = getattr(exc, "details", None)
+    return error_response(status, str(exc), headers,
+                          details if isinstance(details, dict) else None)
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:

@@ -1,62 +1,218 @@
-"""Pick a sensor profile from the scan itself when the client names none.
+"""Which profile labels a scan: chosen only when the scan's structure matches, never silently.
 
-The evidence, strongest first:
-1. the point count matches a declared range-image grid of a profile *and* the point order really
-   forms that image (per-beam elevation is consistent): an organised Ouster scan;
-2. the intensity values: Velodyne reports 8-bit integers (0..255); Ouster raw counts go far
-   beyond 255, and RELLIS-style raw/65535 values are recognised by their exact integrality
-   after scaling;
-3. otherwise the reference profile (Ouster), said so in the decision.
+Without ``sensor=`` (:func:`route`) a profile is chosen only when the scan's measured structure
+(:mod:`app.sensors.structure`: range-image grid and row elevations, ring elevations, or the
+elevations of an unorganised cloud) matches the profile's beam layout
+(:mod:`app.sensors.layout`; the shipped profiles' from :mod:`app.sensors.known`) *and* its
+intensity values can be in the profile's units. Otherwise :class:`NoMatchingProfile` (422)
+lists every candidate with what it expects and how to register the sensor. A profile without a
+known layout is never chosen automatically (it is listed, to be named with ``sensor=``).
+
+With ``sensor=`` (:func:`check_explicit`) the named profile is used unless the scan clearly
+contradicts it (another beam count or beam elevations, or intensity outside its units): then
+422 says what was seen and what was expected. Scans without a return are never refused (every
+label is 0 whatever the profile).
+
+Either way the decision carries the range-image grid the scan was found to form, so an
+ouster-sdk (beam-major) frame of a sensor whose profile was fitted on column-major RELLIS
+scans still takes the range-image path.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from app.errors import InvalidParameter
-from app.pipeline.geometry import grid_is_plausible
+from app.errors import InvalidParameter, NoMatchingProfile
 from app.profiles import SensorProfile
-from app.scan import Scan
+from app.scan import Grid, Scan
+from app.sensors.known import layout_of
+from app.sensors.layout import BeamLayout, Match, compare_cloud, compare_rows
+from app.sensors.structure import (
+    IntensityEvidence,
+    ScanStructure,
+    intensity_evidence,
+    measure,
+    units_compatible,
+)
+
+#: How to register a sensor, appended to every refusal.
+REGISTER_HINT = (
+    "register the sensor with POST /profiles {\"name\", \"from\": BASE, \"ouster_metadata\": "
+    "{...}} or {\"name\", \"from\", \"velodyne_calibration\": \"<YAML>\"} (CLI: lidarseg "
+    "profiles create NAME --from BASE --ouster-metadata META.json | --velodyne-calibration "
+    "FILE.yaml)"
+)
 
 
 @dataclass(frozen=True)
 class RoutingDecision:
-    """Which profile a scan goes to and why (reported in the X-Routing header)."""
+    """Which profile a scan goes to and why (reported in the X-Routing header).
+
+    ``grid``: the range-image layout the scan's point order forms (None: unorganised); the
+    caller attaches it to the scan before segmenting.
+    """
 
     profile: str
     reason: str
+    grid: Grid | None = None
 
 
-def route(scan: Scan, profiles: Mapping[str, SensorProfile]) -> RoutingDecision:
-    """Choose one of ``profiles`` (by name) for ``scan``; InvalidParameter when none fits."""
+@dataclass(frozen=True)
+class Assessment:
+    """One profile against one scan."""
+
+    name: str
+    layout: BeamLayout | None
+    structure: Match | None  # None: the profile has no layout to compare with
+    units_ok: bool
+    units_seen: str
+    units: str
+
+    @property
+    def matches(self) -> bool:
+        return self.structure is not None and self.structure.ok and self.units_ok
+
+    def candidate(self) -> dict[str, Any]:
+        """The ``candidates`` entry of a refusal."""
+        expects = self.layout.describe() if self.layout is not None else "an unknown beam layout"
+        why = []
+        if self.structure is None:
+            why.append("its beam layout is unknown, name it with sensor= to use it")
+        elif not self.structure.ok:
+            why.append(self.structure.detail)
+        if not self.units_ok:
+            why.append(f"{self.units_seen} is not in {self.units} units")
+        return {"sensor": self.name, "expects": f"{expects}; intensity in {self.units} units",
+                "mismatch": "; ".join(why) or None}
+
+
+def compare(structure: ScanStructure, layout: BeamLayout) -> Match:
+    """The scan's structure against one layout (rows, rings or cloud)."""
+    if structure.grid is not None:
+        assert structure.row_elevations is not None
+        if structure.grid.rows != layout.beams:
+            return Match(False, f"{structure.grid.rows} beams seen, {layout.beams} expected")
+        if layout.columns and layout.family == "ouster" and structure.grid.cols != layout.columns:
+            # Another lidar mode of the same sensor: the beams are what matter, say so.
+            m = compare_rows(structure.row_elevations, layout)
+            return Match(m.ok, m.detail + f" ({structure.grid.cols} columns, the metadata's "
+                                          f"mode has {layout.columns})")
+        return compare_rows(structure.row_elevations, layout)
+    if structure.ring_elevations is not None:
+        return compare_rows(structure.ring_elevations, layout)
+    if structure.cloud_elevations is not None:
+        return compare_cloud(structure.cloud_elevations, layout)
+    return Match(False, "no returns to compare")
+
+
+def assess(
+    name: str, profile: SensorProfile, structure: ScanStructure, scan: Scan,
+    evidence: IntensityEvidence, *, check_units: bool = True,
+) -> Assessment:
+    """How ``scan`` (measured as ``structure``) fits the profile ``name``."""
+    layout = layout_of(name, profile.layout)
+    match = compare(structure, layout) if layout is not None else None
+    if check_units:
+        ok, seen = units_compatible(profile, scan.intensity, evidence)
+    else:
+        ok, seen = True, "intensity scale given by the client"
+    return Assessment(name, layout, match, ok, seen, profile.intensity_units)
+
+
+def _no_returns_decision(profiles: Mapping[str, SensorProfile], grid: Grid | None,
+                         why: str) -> RoutingDecision:
+    references = [n for n, p in profiles.items() if p.reference_profile is None]
+    name = references[0] if references else next(iter(profiles))
+    return RoutingDecision(name, f"{why}: every point gets label 0", grid)
+
+
+def _reason(structure: ScanStructure, chosen: Assessment, others: list[str]) -> str:
+    assert chosen.structure is not None
+    if structure.grid is not None:
+        shape = f"organised {structure.grid.rows}x{structure.grid.cols} range image " \
+                f"({structure.grid.order})"
+    elif structure.ring_elevations is not None:
+        shape = f"unorganised, {structure.ring_elevations.size} rings"
+    else:
+        shape = "unorganised"
+    text = f"{shape}: {chosen.structure.detail}; {chosen.units_seen}, {chosen.units} units"
+    if others:
+        text += f"; also matches {', '.join(others)}"
+    return text
+
+
+def route(
+    scan: Scan, profiles: Mapping[str, SensorProfile], *, intensity_scale: float | None = None
+) -> RoutingDecision:
+    """Choose one of ``profiles`` (by name) for ``scan``.
+
+    Raises:
+        InvalidParameter: no profile is loaded.
+        NoMatchingProfile: none matches; its ``candidates`` say what each expects.
+    """
     if not profiles:
         raise InvalidParameter("no sensor profile is loaded; name one with ?sensor=")
-    n = len(scan)
-    for name, prof in profiles.items():
-        grid = scan.grid or prof.match_grid(n)
-        if grid is not None and prof.grids and grid_is_plausible(scan.xyz, grid):
-            return RoutingDecision(name, f"organised {grid.rows}x{grid.cols} range image")
+    structure = measure(scan, profiles.values())
+    evidence = intensity_evidence(scan.intensity)
+    if structure.returns == 0 or evidence.count == 0:
+        why = "no returns" if structure.returns == 0 else "no finite intensity"
+        return _no_returns_decision(profiles, structure.grid, why)
+    found = [assess(n, p, structure, scan, evidence, check_units=intensity_scale is None)
+             for n, p in profiles.items()]
+    matches = [a for a in found if a.matches]
+    if matches:
+        return RoutingDecision(matches[0].name,
+                               _reason(structure, matches[0], [a.name for a in matches[1:]]),
+                               structure.grid)
+    raise NoMatchingProfile(
+        f"no sensor profile matches this scan ({structure.describe()}, "
+        f"{found[0].units_seen}); {REGISTER_HINT}",
+        [a.candidate() for a in found],
+    )
 
-    finite = scan.intensity[np.isfinite(scan.intensity)]
-    peak = float(finite.max(initial=0.0))
-    integral = finite.size > 0 and bool(np.all(finite == np.round(finite)))
-    by_units = {p.intensity_units: name for name, p in profiles.items()}
-    velodyne = by_units.get("velodyne-8bit")
-    if velodyne is not None:
-        if integral and peak <= 255:
-            return RoutingDecision(velodyne, "unorganised, 8-bit integer intensity")
-        # k/255 is checked before raw/65535: every k/255 is also a multiple of 1/65535.
-        if profiles[velodyne].detect_intensity_scale(scan.intensity) != 1.0:
-            return RoutingDecision(velodyne, "unorganised, 8-bit intensity divided by 255")
-    for name, prof in profiles.items():
-        if prof.intensity_units == "ouster-raw-counts" and (
-            (integral and peak > 255) or prof.detect_intensity_scale(scan.intensity) != 1.0
-        ):
-            return RoutingDecision(name, "intensity in Ouster raw-count units")
-    references = [n for n, p in profiles.items() if p.reference_profile is None]
-    if references:
-        return RoutingDecision(references[0], "no distinctive evidence; reference profile")
-    return RoutingDecision(next(iter(profiles)), "no distinctive evidence")
+
+def check_explicit(
+    scan: Scan, name: str, profile: SensorProfile, *, intensity_scale: float | None = None
+) -> RoutingDecision:
+    """The decision for ``sensor=name``; InvalidParameter (422) when the scan contradicts it.
+
+    A contradiction is a measured structure that does not match the profile's layout (another
+    beam count, other beam elevations) or intensity values outside its units (not checked when
+    the client gives ``intensity_scale``). Profiles without a layout, and scans without a
+    return, are never refused.
+    """
+    structure = measure(scan, [profile])
+    evidence = intensity_evidence(scan.intensity)
+    if structure.returns == 0 or evidence.count == 0:
+        return RoutingDecision(name, "explicit", structure.grid)
+    a = assess(name, profile, structure, scan, evidence, check_units=intensity_scale is None)
+    problems = []
+    if a.structure is not None and not a.structure.ok:
+        problems.append(a.structure.detail)
+    if not a.units_ok:
+        problems.append(f"{a.units_seen} is not in {a.units} units")
+    if problems:
+        expects = a.layout.describe() if a.layout is not None else "its sensor"
+        raise InvalidParameter(
+            f"the scan is {structure.describe()} but profile {name!r} expects {expects} with "
+            f"intensity in {a.units} units ({'; '.join(problems)}); omit sensor= to route it "
+            f"to a matching profile, or {REGISTER_HINT}"
+        )
+    return RoutingDecision(name, "explicit", structure.grid)
+
+
+def summarise(structure: ScanStructure) -> dict[str, Any]:
+    """A JSON-able view of a measured structure (for reports and the CLI)."""
+    out: dict[str, Any] = {"points": structure.points, "returns": structure.returns,
+                           "description": structure.describe()}
+    if structure.grid is not None:
+        out["grid"] = [structure.grid.rows, structure.grid.cols, structure.grid.order]
+    el = structure.row_elevations if structure.grid is not None else structure.ring_elevations
+    if el is not None and np.isfinite(el).any():
+        out["elevation_span_deg"] = [round(float(np.nanmax(el)), 2),
+                                     round(float(np.nanmin(el)), 2)]
+    return out

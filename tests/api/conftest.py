@@ -17,6 +17,7 @@ from fastapi.testclient import TestClient
 from app.config import Settings
 from app.main import create_app
 from app.scan import Scan
+from app.sensors.known import KNOWN_LAYOUTS
 from tests.api.helpers import TOKEN, build_store, make_settings
 from tests.simulator import OUSTER_LIKE_GAIN, SimulatedScan, default_scene, simulate, unorganised
 
@@ -72,8 +73,10 @@ def sim_rellis() -> SimulatedScan:
 @pytest.fixture(scope="session")
 def sim_velodyne() -> SimulatedScan:
     """An unorganised (shuffled, no-return points dropped) scan with 8-bit integer intensity."""
+    # The VLP-32C's own beam elevations: routing matches a scan to a profile by its beams.
     base = unorganised(
-        simulate(default_scene(), rows=32, cols=512, gain=OUSTER_LIKE_GAIN, quantize=True)
+        simulate(default_scene(), rows=32, cols=512, gain=OUSTER_LIKE_GAIN, quantize=True,
+                 elevation_deg=KNOWN_LAYOUTS["velodyne-vlp32c"].elevations_deg)
     )
     inten = np.clip(np.round(base.scan.intensity / 4.0), 0, 255).astype(np.float32)
     base.scan = Scan(base.scan.xyz, inten)

@@ -7,14 +7,17 @@ outside the model store (``..``, ``%2F``, ``1.5``, ``-1`` are all refused with 4
 
 from __future__ import annotations
 
+import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Query
+from fastapi import APIRouter, Path, Query, Request
+from starlette.concurrency import run_in_threadpool
 
 from app.api import SafeJSONResponse
 from app.api.deps import AdminDep, ServiceDep
 from app.api.metrics import show_profiles
 from app.api.schemas import ActivateResult, ProfileList, error_responses
+from app.errors import BadInput, InvalidParameter, PayloadTooLarge
 from app.store import parse_version
 
 router = APIRouter(prefix="/profiles", tags=["profiles"])
@@ -26,6 +29,74 @@ NamePath = Annotated[str, Path(description="profile name, e.g. ouster-os1-64")]
             responses={200: {"model": ProfileList}, **error_responses(503)})
 def list_profiles(service: ServiceDep) -> dict[str, Any]:
     return {"profiles": service.profiles_summary()}
+
+
+#: Largest registration body: an Ouster metadata file is 2-10 kB, a VLS-128 YAML 30 kB.
+MAX_REGISTRATION_BYTES = 2 << 20
+
+_REGISTRATION_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "required": ["name", "from"],
+    "properties": {
+        "name": {"type": "string", "pattern": "^[a-z0-9][a-z0-9-]{0,62}$",
+                 "description": "the new profile's name"},
+        "from": {"type": "string", "description": "the profile whose models it inherits"},
+        "ouster_metadata": {"type": "object",
+                            "description": "the sensor's metadata JSON, as ouster-sdk reads it"},
+        "velodyne_calibration": {"type": "string",
+                                 "description": "the ROS velodyne driver's calibration YAML"},
+    },
+}
+
+
+async def _registration(request: Request) -> dict[str, Any]:
+    """The JSON object of a registration request (400 malformed, 413 too large, 422 shape)."""
+    declared = request.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) > MAX_REGISTRATION_BYTES:
+        raise PayloadTooLarge("a registration body is at most 2 MiB")
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > MAX_REGISTRATION_BYTES:
+            raise PayloadTooLarge("a registration body is at most 2 MiB")
+    try:
+        doc = json.loads(bytes(body))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise BadInput("the body must be a JSON object {\"name\", \"from\", "
+                       "\"ouster_metadata\" | \"velodyne_calibration\"}") from exc
+    if not isinstance(doc, dict):
+        raise InvalidParameter("the body must be a JSON object with name, from and "
+                               "ouster_metadata or velodyne_calibration")
+    unknown = sorted(set(doc) - {"name", "from", "ouster_metadata", "velodyne_calibration"})
+    if unknown:
+        raise InvalidParameter(f"unknown field(s) {', '.join(map(repr, unknown))}; expected "
+                               "name, from, ouster_metadata or velodyne_calibration")
+    for key in ("name", "from"):
+        if not isinstance(doc.get(key), str):
+            raise InvalidParameter(f"{key!r} must be a string")
+    meta = doc.get("ouster_metadata")
+    if meta is not None and not isinstance(meta, dict | str):
+        raise InvalidParameter("ouster_metadata must be the metadata JSON object")
+    cal = doc.get("velodyne_calibration")
+    if cal is not None and not isinstance(cal, str):
+        raise InvalidParameter("velodyne_calibration must be the calibration YAML as a string")
+    return doc
+
+
+@router.post("", response_class=SafeJSONResponse, dependencies=[AdminDep], status_code=201,
+             summary="Register a sensor: a new profile inheriting another profile's models",
+             openapi_extra={"requestBody": {"required": True, "content": {
+                 "application/json": {"schema": _REGISTRATION_SCHEMA}}}},
+             responses=error_responses(400, 401, 403, 409, 413, 422, 503, 507))
+async def create_profile(request: Request, service: ServiceDep) -> dict[str, Any]:
+    doc = await _registration(request)
+    result: dict[str, Any] = await run_in_threadpool(
+        service.create_profile, doc["name"], doc["from"],
+        ouster_metadata=doc.get("ouster_metadata"),
+        velodyne_calibration=doc.get("velodyne_calibration"),
+    )
+    show_profiles({n: s.version for n, s in service.registry.serving().items()})
+    return result
 
 
 @router.get("/{name}", response_class=SafeJSONResponse,

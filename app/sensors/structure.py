@@ -1,0 +1,217 @@
+"""What a scan shows of its sensor: range-image grid, beams and their elevations, intensity units.
+
+Routing (:mod:`app.pipeline.routing`) compares this with each profile's
+:class:`~app.sensors.layout.BeamLayout`; it never trusts the point count alone.
+
+* **Grid.** A scan whose point count is ``rows x cols`` for a shape some profile declares, or an
+  Ouster shape (16/32/64/128 beams x 512/1024/2048/4096 columns), in either order (beam-major
+  as ouster-sdk writes, column-major as RELLIS-3D stores), is organised when that order really
+  forms a range image (:func:`app.pipeline.geometry.grid_is_plausible`). Its rows' median
+  elevations are then measured on every 8th column or so (about 16k points).
+* **Rings.** An unorganised scan with a ``ring`` field (a Velodyne driver's): per-ring median
+  elevation of the returns beyond 2 m.
+* **Cloud.** Otherwise the elevations of the returns beyond 5 m (at most 50k, evenly
+  subsampled), compared with a layout's beams (:func:`app.sensors.layout.compare_cloud`).
+* **Intensity units** (:func:`units_compatible`): judged from the values against each profile's
+  own limits and normalisations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from app.pipeline.geometry import grid_is_plausible
+from app.profiles import SensorProfile
+from app.scan import Grid, GridOrder, Scan
+from app.sensors.velodyne import ring_elevations
+
+OUSTER_SHAPES: tuple[tuple[int, int], ...] = tuple(
+    (rows, cols) for rows in (16, 32, 64, 128) for cols in (512, 1024, 2048, 4096)
+)
+#: Returns closer than this are left out of the cloud elevations (laser offsets, the vehicle).
+CLOUD_MIN_RANGE_M = 5.0
+CLOUD_MAX_SAMPLES = 50_000
+ORDERS: tuple[GridOrder, ...] = ("beam-major", "column-major")
+
+
+@dataclass(frozen=True)
+class ScanStructure:
+    """The measured structure of one scan.
+
+    Attributes:
+        points: N. returns: points with a finite, non-zero range.
+        grid: the range-image layout the point order forms, or None.
+        row_elevations: (rows,) float64 degrees, top row first, NaN for rows without
+            returns (organised scans only).
+        ring_elevations: (rings,) float64 degrees, top beam first (a ``ring`` field).
+        cloud_elevations: (M,) float64 degrees of returns beyond 5 m (unorganised, no ring).
+    """
+
+    points: int
+    returns: int
+    grid: Grid | None = None
+    row_elevations: npt.NDArray[np.float64] | None = None
+    ring_elevations: npt.NDArray[np.float64] | None = None
+    cloud_elevations: npt.NDArray[np.float64] | None = None
+
+    @property
+    def beams(self) -> int | None:
+        """The beam count seen (grid rows or rings), None for a plain cloud."""
+        if self.grid is not None:
+            return self.grid.rows
+        if self.ring_elevations is not None:
+            return int(self.ring_elevations.size)
+        return None
+
+    def describe(self) -> str:
+        """One phrase for error messages: "an organised 128 x 1024 beam-major range image
+        (elevations +10.8..-11.1°)"."""
+        if self.returns == 0:
+            return f"{self.points} points without a return"
+        if self.grid is not None:
+            el = self.row_elevations
+            span = ""
+            if el is not None and np.isfinite(el).any():
+                span = f" (elevations {np.nanmax(el):+.1f}..{np.nanmin(el):+.1f} deg)"
+            return (f"an organised {self.grid.rows} x {self.grid.cols} {self.grid.order} range "
+                    f"image{span}")
+        if self.ring_elevations is not None:
+            el = self.ring_elevations
+            return (f"an unorganised scan with {el.size} rings (elevations {el[0]:+.1f}.."
+                    f"{el[-1]:+.1f} deg)")
+        ce = self.cloud_elevations
+        if ce is not None and ce.size:
+            lo, hi = np.percentile(ce, [0.5, 99.5])
+            return (f"an unorganised scan of {self.points} points without rings (elevations "
+                    f"{hi:+.1f}..{lo:+.1f} deg)")
+        return f"an unorganised scan of {self.points} points"
+
+
+def _ranges(xyz: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+    x = xyz.astype(np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        r: npt.NDArray[np.float64] = np.sqrt(np.einsum("ij,ij->i", x, x))
+    return r
+
+
+def row_elevations(xyz: npt.NDArray[np.float32], grid: Grid) -> npt.NDArray[np.float64]:
+    """(rows,) float64 median elevation (degrees) of each row's returns, NaN without any.
+
+    Measured on every ``cols // 128``-th column (staggered columns are fine: a row is one beam).
+    """
+    stride = max(1, grid.cols // 128)
+    img = grid.to_image(np.asarray(xyz))[:, ::stride].astype(np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        r = np.sqrt(np.sum(img * img, axis=2))
+        el = np.degrees(np.arcsin(np.clip(img[..., 2] / np.where(r > 0, r, np.nan), -1, 1)))
+    el[~(np.isfinite(r) & (r > 0.5))] = np.nan
+    out = np.full(grid.rows, np.nan)
+    have = np.isfinite(el).sum(axis=1) >= 2
+    if have.any():
+        out[have] = np.nanmedian(el[have], axis=1)
+    return out
+
+
+def candidate_grids(n: int, profiles: Iterable[SensorProfile] = ()) -> list[Grid]:
+    """Grids with ``n`` cells to try: the profiles' declared shapes and the Ouster shapes, most
+    rows first, each in both orders (beam-major first; distinct)."""
+    shapes: list[tuple[int, int]] = []
+    for p in profiles:
+        for spec in p.grids:
+            shapes.append((spec.rows, spec.cols))
+        lay = getattr(p, "layout", None)
+        if lay is not None and lay.columns:
+            shapes.append((lay.beams, lay.columns))
+    shapes.extend(OUSTER_SHAPES)
+    # Most rows first: a real image read with half its rows (two beams per row) can still look
+    # plausible (measured: the OS1-32 frame as 16 x 2048), the other way round it cannot (two
+    # rows of one beam are not strictly ordered in elevation).
+    shapes.sort(key=lambda s: -s[0])
+    out: list[Grid] = []
+    for rows, cols in shapes:
+        if rows * cols != n:
+            continue
+        for order in ORDERS:
+            g = Grid(rows, cols, order)
+            if g not in out:
+                out.append(g)
+    return out
+
+
+def measure(scan: Scan, profiles: Iterable[SensorProfile] = ()) -> ScanStructure:
+    """The structure of ``scan`` (see the module docstring); ``profiles`` add grid shapes."""
+    xyz = scan.xyz
+    n = len(scan)
+    rng = _ranges(xyz)
+    finite = np.isfinite(rng) & (rng > 0)
+    returns = int(np.count_nonzero(finite))
+    if returns == 0:
+        return ScanStructure(n, 0)
+    grids = [scan.grid] if scan.grid is not None else candidate_grids(n, profiles)
+    for grid in grids:
+        if grid_is_plausible(xyz, grid):
+            return ScanStructure(n, returns, grid=grid, row_elevations=row_elevations(xyz, grid))
+    ring = scan.extra.get("ring")
+    if ring is not None:
+        rings = ring_elevations(ring, xyz)
+        if rings is not None:
+            return ScanStructure(n, returns, ring_elevations=rings)
+    far = np.flatnonzero(finite & (rng > CLOUD_MIN_RANGE_M) & np.isfinite(xyz[:, 2]))
+    if far.size > CLOUD_MAX_SAMPLES:
+        far = far[:: far.size // CLOUD_MAX_SAMPLES + 1]
+    el = np.degrees(np.arcsin(np.clip(xyz[far, 2].astype(np.float64) / rng[far], -1.0, 1.0)))
+    return ScanStructure(n, returns, cloud_elevations=el)
+
+
+@dataclass(frozen=True)
+class IntensityEvidence:
+    """Summary of a scan's intensity values (finite, non-negative ones)."""
+
+    count: int
+    peak: float
+    integral: bool
+
+
+def intensity_evidence(intensity: npt.NDArray[np.float32]) -> IntensityEvidence:
+    """Peak and integrality of the finite intensity values (4096 evenly spaced samples for
+    the integrality test)."""
+    v = intensity[np.isfinite(intensity)]
+    if v.size == 0:
+        return IntensityEvidence(0, 0.0, True)
+    sample = v[:: max(1, v.size // 4096)]
+    return IntensityEvidence(int(v.size), float(v.max()), bool(np.all(sample == np.round(sample))))
+
+
+def units_compatible(profile: SensorProfile, intensity: npt.NDArray[np.float32],
+                     evidence: IntensityEvidence | None = None) -> tuple[bool, str]:
+    """Can ``intensity`` be in ``profile``'s units? (compatible, what was seen).
+
+    After the profile's own scale detection (raw/65535, 8-bit/255, ...):
+    * count-like units (``max_raw_intensity > 1``): values at most ``max_raw_intensity``, and
+      either integers or above 1 (values all within 0..1 that are no recognised normalisation
+      are not counts, e.g. KITTI remission);
+    * 8-bit units (``max_raw_intensity <= 255``) also need integers;
+    * fraction units (``max_raw_intensity <= 1``): values within 0..max.
+    No finite value at all is compatible with anything (nothing to label).
+    """
+    ev = evidence or intensity_evidence(intensity)
+    if ev.count == 0:
+        return True, "no finite intensity"
+    scale = profile.detect_intensity_scale(intensity)
+    peak = ev.peak * scale
+    integral = ev.integral or scale != 1.0
+    limit = profile.max_raw_intensity
+    seen = (f"intensity up to {ev.peak:g}" + (" (integers)" if ev.integral else "")
+            + (f", read as raw / {scale:g}" if scale != 1.0 else ""))
+    if peak > limit * (1 + 1e-6):
+        return False, seen
+    if limit > 1:
+        if limit <= 255 and not integral:
+            return False, seen
+        if not integral and peak <= 1:
+            return False, seen
+    return True, seen
