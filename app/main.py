@@ -1,8 +1,10 @@
 """The ASGI application: ``create_app(settings)`` (tests, embedding) and ``app_factory`` (uvicorn).
 
 Nothing heavy happens at import or in ``create_app``: the lifespan builds the service, loads the
-active profiles (``service.start``) and then polls the store every ``reload_interval_s`` so that
-every worker process picks up a newly activated version on its own.
+active profiles (``service.start``), starts the pipeline slots (:mod:`app.api.pipeline`: child
+processes by default) behind their admission (:mod:`app.api.admission`), and then polls the
+store every ``reload_interval_s`` so that every worker process picks up a newly activated
+version on its own.
 """
 
 from __future__ import annotations
@@ -20,9 +22,11 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from app import __version__
+from app.api.admission import Admission
 from app.api.errors import install_error_handlers
 from app.api.limits import BodyLimitMiddleware
 from app.api.metrics import ObservabilityMiddleware, show_profiles
+from app.api.pipeline import Pipeline, ProcessPipeline, ThreadPipeline, default_slots
 from app.api.routes import reports, router, viewer
 from app.config import Settings
 from app.service import LidarSegService
@@ -68,6 +72,17 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         svc = service if service is not None else LidarSegService(cfg)
         await run_in_threadpool(_start, svc)
+        slots = default_slots(cfg)
+        # Waiting scans hold their bodies: at most 8 per slot besides the running ones.
+        admission = Admission(slots, cfg.max_queue_ms / 1e3, max_waiting=8 * slots)
+        pipeline: Pipeline
+        if service is not None or cfg.pipeline == "thread":
+            # A service object handed in (tests, embedding) lives in this process only.
+            pipeline = ThreadPipeline(svc, slots, admission.release)
+        else:
+            pipeline = ProcessPipeline(cfg, slots, admission.release)
+        await pipeline.start()
+        app.state.admission, app.state.pipeline = admission, pipeline
         app.state.service = svc
         task = asyncio.create_task(_reload_loop(svc, cfg.reload_interval_s))
         try:
@@ -77,6 +92,8 @@ def create_app(
             with contextlib.suppress(asyncio.CancelledError):
                 await task
             app.state.service = None
+            app.state.admission = app.state.pipeline = None
+            await pipeline.close()
 
     app = FastAPI(
         title="lidarseg",
@@ -86,6 +103,8 @@ def create_app(
     )
     app.state.settings = settings
     app.state.service = None
+    app.state.admission = None
+    app.state.pipeline = None
     install_error_handlers(app)
     app.include_router(router)
     app.include_router(reports.router)

@@ -17,7 +17,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.metrics import count_error
-from app.errors import LidarSegError, Unauthorized, http_status
+from app.errors import LidarSegError, Overloaded, Unauthorized, http_status
 
 log = logging.getLogger("lidarseg.api")
 
@@ -72,11 +72,16 @@ async def _domain_error(request: Request, exc: Exception) -> JSONResponse:
     if status >= 500:
         # A failure of ours, described by a domain message (e.g. a corrupt model): log it.
         log.error("request %s failed: %s: %s", _request_id(request), type(exc).__name__, exc)
-    headers = None
+    headers: dict[str, str] = {}
     if isinstance(exc, Unauthorized):
-        headers = {"WWW-Authenticate": 'Bearer realm="lidarseg admin"'}
+        headers["WWW-Authenticate"] = 'Bearer realm="lidarseg admin"'
+    if isinstance(exc, Overloaded):
+        headers["Retry-After"] = str(exc.retry_after_s)
+    if status in (408, 413):
+        # The unread rest of the body makes the connection unusable for another request.
+        headers["Connection"] = "close"
     details = getattr(exc, "details", None)
-    return error_response(status, str(exc), headers,
+    return error_response(status, str(exc), headers or None,
                           details if isinstance(details, dict) else None)
 
 
@@ -101,8 +106,11 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
 
 async def _internal_error(request: Request, exc: Exception) -> JSONResponse:
     rid = _request_id(request)
-    count_error("internal")
-    # The traceback goes to the log only; the client gets the id to quote.
+    # An internal error may name its kind (app.formats.DecoderFailure: "decoder_failure"): a
+    # decoder that failed on a body is a 500 like any bug, counted apart as a place to look.
+    count_error(str(getattr(exc, "error_kind", "internal")))
+    # The traceback goes to the log only; the client gets the id to quote (a pipeline child
+    # logs its own traceback under the same id).
     log.error("request %s: unhandled %s", rid, type(exc).__name__, exc_info=exc)
     return error_response(
         500, f"internal error; see the server log (request id {rid})", {"X-Request-ID": rid}

@@ -69,6 +69,20 @@ STAGE_SECONDS = Histogram(
     buckets=STAGE_BUCKETS,
 )
 
+#: Queue buckets (seconds): the default bound is 100 ms (LIDARSEG_MAX_QUEUE_MS).
+QUEUE_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0)
+QUEUE_SECONDS = Histogram(
+    "lidarseg_queue_seconds",
+    "Time an admitted /segment scan waited for a pipeline slot (also when it waited in vain).",
+    buckets=QUEUE_BUCKETS,
+)
+REJECTED = Counter(
+    "lidarseg_rejected_total",
+    "Scans refused with 503 because the pipeline was busy: 'expected_wait' at arrival, "
+    "'waited' after waiting out the bound.",
+    ["reason"],
+)
+
 #: The ``profile`` label of requests that did not go through a profile.
 NO_PROFILE = "none"
 #: The ``endpoint`` label of requests that matched no route.

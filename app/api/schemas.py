@@ -49,6 +49,8 @@ class ReadyBody(BaseModel):
 
     ready: bool
     profiles: dict[str, ProfileState]
+    #: Pipeline slots: mode ("process"/"thread"), slots, ready (slots serving), pids, replaced.
+    pipeline: dict[str, Any] | None = None
     error: str | None = None
 
 
@@ -108,17 +110,20 @@ ERROR_DESCRIPTIONS: dict[int, str] = {
     401: "admin endpoint without a valid 'Authorization: Bearer <token>'",
     403: "admin endpoints are disabled: LIDARSEG_ADMIN_TOKEN is not set on the server",
     404: "unknown sensor profile, version or endpoint",
+    408: "the request body did not arrive in time (LIDARSEG_BODY_TIMEOUT_S)",
     409: "another calibration of this profile is being published",
     413: "body, multipart part or scan over a configured limit",
-    415: "unsupported content type",
+    415: "unsupported content type, or a Content-Encoding other than identity",
     422: "invalid parameter or upload",
     500: "internal error; the body quotes the request id to look up in the server log",
-    503: "not ready: the profile has no loaded version (yet)",
+    503: "not ready (the profile has no loaded version yet), or at capacity: the scan would "
+         "wait longer than LIDARSEG_MAX_QUEUE_MS or its X-Deadline-Ms (with Retry-After)",
     507: "the model store refused the write; nothing was published",
 }
 
-#: Statuses any route can answer: bodies over the limit (all routes), unexpected failures.
-COMMON_ERRORS = (413, 500)
+#: Statuses any route can answer: bodies over the limit or content-encoded (all routes),
+#: unexpected failures.
+COMMON_ERRORS = (413, 415, 500)
 
 
 def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:

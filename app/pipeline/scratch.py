@@ -1,4 +1,4 @@
-"""Scratch arrays reused from scan to scan, one set per thread at a time.
+"""Scratch arrays reused from scan to scan, one set per pipeline slot (one per thread at a time).
 
 Every per-scan stage (the organised normals in :mod:`app.pipeline.geometry`, the fused
 features and smoothing in :mod:`app.pipeline.features` / :mod:`app.pipeline.fused`) takes its
@@ -38,8 +38,21 @@ class Scratch:
 _POOL: list[Scratch] = []
 _POOL_LOCK = threading.Lock()
 #: Scratch sets kept between calls (bounds memory under concurrency: ~20 MB each for OS1-64).
+#: The server sets it to its number of pipeline slots (:func:`set_pool_size`): the sets belong
+#: to the slots, so memory does not grow with the number of clients or threads.
 _POOL_MAX = 2
 _HELD = threading.local()
+
+
+def set_pool_size(n: int) -> None:
+    """Keep at most ``n`` (>= 1) scratch sets between calls: one per pipeline slot (a call
+    beyond them still gets a set, which is dropped afterwards)."""
+    global _POOL_MAX
+    if n < 1:
+        raise ValueError("the scratch pool needs at least one set")
+    with _POOL_LOCK:
+        _POOL_MAX = int(n)
+        del _POOL[_POOL_MAX:]
 
 
 @contextlib.contextmanager

@@ -90,11 +90,18 @@ def build_store(root: Path) -> Path:
 
 
 def make_settings(store: Path, **overrides: object) -> Settings:
-    """Settings over ``store`` with the test admin token and a fast reload poll."""
+    """Settings over ``store`` with the test admin token and a fast reload poll.
+
+    The pipeline runs in the threadpool (``pipeline="thread"``): in-process tests can patch
+    it, and a TestClient app starts no child processes. The process pipeline, the server's
+    default, is tested through real servers (tests/hostile, tests/e2e) and
+    tests/api/test_pipeline.py.
+    """
     values: dict[str, object] = {
         "store": store,
         "admin_token": SecretStr(TOKEN),
         "reload_interval_s": 0.2,
+        "pipeline": "thread",
     }
     values.update(overrides)
     return Settings(**values)  # type: ignore[arg-type]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 
 from app.api import SafeJSONResponse
 from app.api.deps import OptionalServiceDep
@@ -40,20 +40,29 @@ def _not_ready_sentence(body: dict[str, Any]) -> str:
         503: {"model": ReadyBody, "description": "not ready; the body says which profile and why"},
     },
 )
-def readyz(service: OptionalServiceDep) -> SafeJSONResponse:
-    if service is None:
+async def readyz(request: Request, service: OptionalServiceDep) -> SafeJSONResponse:
+    # async (on the event loop, no threadpool hop): readiness must not queue behind anything.
+    pipeline = getattr(request.app.state, "pipeline", None)
+    if service is None or pipeline is None:
         return SafeJSONResponse(
             {"ready": False, "error": "not ready: the service is still starting", "profiles": {}},
             status_code=503,
         )
     ready, body = service.readiness()
-    if ready:
+    status = pipeline.status()
+    body["pipeline"] = status
+    if ready and status["ready"]:
         return SafeJSONResponse(body)
-    return SafeJSONResponse({**body, "error": _not_ready_sentence(body)}, status_code=503)
+    if ready:
+        error = "not ready: every pipeline slot is being restarted"
+    else:
+        error = _not_ready_sentence(body)
+    return SafeJSONResponse({**body, "ready": False, "error": error}, status_code=503)
 
 
 @router.get("/metrics", response_class=Response, summary="Prometheus text exposition",
             responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}})
-def metrics() -> Response:
+async def metrics() -> Response:
+    # On the event loop: /metrics never waits for a threadpool thread behind uploads.
     data, content_type = render()
     return Response(data, media_type=content_type)

@@ -1,43 +1,36 @@
 """``POST /segment``: one scan in, one label per point out (SPEC "HTTP").
 
-The route only negotiates, decodes, calls :meth:`LidarSegService.segment` and encodes. The raw
-body is read once as bytes and decoded without a copy; all CPU work runs in the threadpool so
-the event loop keeps accepting requests.
+The route only negotiates, admits and hands the body to a pipeline slot; decoding, segmenting
+and encoding (:func:`app.api.jobs.run_job`) run in the slot (a child process by default,
+:mod:`app.api.pipeline`), so no scan can stall the event loop. The admission
+(:mod:`app.api.admission`) refuses at once, with 503 and ``Retry-After``, a scan that would wait
+longer than ``LIDARSEG_MAX_QUEUE_MS`` (or the client's ``X-Deadline-Ms``) for a slot.
 """
 
 from __future__ import annotations
 
-import io
-import json
-import time
-from dataclasses import dataclass
-from typing import Annotated, Literal
+import asyncio
+from typing import Annotated
 
-import numpy as np
-from fastapi import APIRouter, Query, Request, Response
-from starlette.concurrency import run_in_threadpool
+from fastapi import APIRouter, Header, Query, Request, Response
 
+from app.api.admission import Admission, parse_deadline_ms
 from app.api.deps import ServiceDep
-from app.api.metrics import POINTS, observe_stages, request_state
+from app.api.jobs import FEATURES_DTYPE, FEATURES_XYZ_DTYPE, JSON, NPY, OCTET, SegmentJob
+from app.api.metrics import POINTS, QUEUE_SECONDS, REJECTED, observe_stages, request_state
+from app.api.pipeline import Pipeline
 from app.api.schemas import SCAN_REQUEST_BODY, SegmentJSON, error_responses
-from app.formats import decode_scan, format_for_media_type
-from app.pipeline.routing import RoutingDecision
-from app.pipeline.segmenter import SegmentResult
+from app.errors import NotReady, Overloaded, RequestTimeout
+from app.formats import format_for_media_type
 from app.profiles import EgoBox
-from app.service import LidarSegService
+
+__all__ = ["FEATURES_DTYPE", "FEATURES_XYZ_DTYPE", "OCTET", "media_type_of", "negotiate", "router",
+           "scan_media_type"]
 
 router = APIRouter(tags=["segment"])
 
-OCTET = "application/octet-stream"
-JSON = "application/json"
-NPY = "application/x-npy"
 #: Response representations, the default first.
 RESPONSE_TYPES: tuple[str, ...] = (OCTET, JSON, NPY)
-#: The per-point ``Accept: application/x-npy`` record: RELLIS id, ρ̂ and α (NaN = not computed).
-FEATURES_DTYPE = np.dtype([("label", "<u4"), ("reflectivity", "<f4"), ("alpha", "<f4")])
-#: The same with ``xyz=true``: the decoded coordinates too (metres), e.g. for the viewer, which
-#: cannot parse PLY/PCD itself.
-FEATURES_XYZ_DTYPE = np.dtype([*FEATURES_DTYPE.descr, ("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
 
 
 def media_type_of(content_type: str | None) -> str:
@@ -79,77 +72,6 @@ def negotiate(accept: str | None) -> str:
     return best
 
 
-@dataclass
-class _Encoded:
-    content: bytes
-    media_type: str
-    result: SegmentResult
-    decision: RoutingDecision
-    timing_ms: dict[str, float]
-
-
-def _features_npy(result: SegmentResult, xyz: np.ndarray | None = None) -> bytes:
-    """(N,) structured npy of label u4, reflectivity f4 (ρ̂), alpha f4 (rad); NaN = not computed.
-
-    With ``xyz`` ((N, 3) f32 metres, the decoded scan) also fields x, y, z.
-    """
-    rec = np.empty(result.labels.shape[0], dtype=FEATURES_DTYPE if xyz is None
-                   else FEATURES_XYZ_DTYPE)
-    rec["label"] = result.labels
-    rec["reflectivity"] = result.features.reflectivity
-    rec["alpha"] = result.features.alpha
-    if xyz is not None:
-        rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    buf = io.BytesIO()
-    np.save(buf, rec, allow_pickle=False)
-    return buf.getvalue()
-
-
-def _run(
-    service: LidarSegService,
-    body: bytes,
-    media_type: str,
-    *,
-    fields: str | None,
-    sensor: str | None,
-    intensity_scale: float | None,
-    response_type: str,
-    xyz: bool = False,
-    ego_box: EgoBox | Literal["profile"] | None = "profile",
-) -> _Encoded:
-    """Decode, segment and encode one scan (CPU work: runs in the threadpool)."""
-    t0 = time.perf_counter()
-    scan = decode_scan(
-        body, media_type, fields=fields, max_points=service.settings.max_points
-    )
-    t1 = time.perf_counter()
-    result, decision = service.segment(scan, sensor=sensor, intensity_scale=intensity_scale,
-                                       ego_box=ego_box)
-    if response_type == NPY:
-        _ = result.features.reflectivity  # α and ρ̂ of the fused path are computed on demand
-    t2 = time.perf_counter()
-    timing = {"decode": (t1 - t0) * 1e3, **result.features.timing_ms}
-    timing["pipeline"] = (t2 - t1) * 1e3  # the whole service call, stages above included
-    labels = result.labels.astype("<u4", copy=False)
-    if response_type == JSON:
-        doc = {
-            "labels": labels.tolist(),
-            "sensor": result.profile,
-            "profile_version": result.version,
-            "counts": result.counts,
-            "timing_ms": {k: round(v, 3) for k, v in timing.items()},
-            "intensity_scale": result.features.intensity_scale,
-            "routing": decision.reason,
-        }
-        content = json.dumps(doc, separators=(",", ":")).encode()
-    elif response_type == NPY:
-        content = _features_npy(result, scan.xyz if xyz else None)
-    else:
-        content = labels.tobytes()
-    timing["encode"] = (time.perf_counter() - t2) * 1e3
-    return _Encoded(content, response_type, result, decision, timing)
-
-
 def _format_scale(scale: float) -> str:
     return format(scale, ".10g")
 
@@ -167,7 +89,7 @@ def _format_scale(scale: float) -> str:
                 NPY: {"schema": {"type": "string", "format": "binary"}},
             },
         },
-        **error_responses(400, 404, 415, 422, 503),
+        **error_responses(400, 404, 408, 415, 422, 503),
     },
     openapi_extra=SCAN_REQUEST_BODY,
 )
@@ -197,37 +119,72 @@ async def segment(
                           "z_min,z_max in metres (sensor frame), or 'none'; omitted: the "
                           "profile's box"),
     ] = None,
+    x_deadline_ms: Annotated[
+        str | None,
+        Header(alias="X-Deadline-Ms",
+               description="whole milliseconds within which the answer is still useful: a "
+                           "scan that cannot get a pipeline slot in time gets 503 at once"),
+    ] = None,
 ) -> Response:
     media_type = scan_media_type(request.headers.get("content-type"))
     response_type = negotiate(request.headers.get("accept"))
     box = EgoBox.from_option(ego_box)  # before the body is read: a bad value costs no upload
-    body = await request.body()
-    out = await run_in_threadpool(
-        _run,
-        service,
-        body,
-        media_type,
+    deadline_ms = parse_deadline_ms(x_deadline_ms)
+    state = request_state(request.scope)
+    admission: Admission | None = getattr(request.app.state, "admission", None)
+    pipeline: Pipeline | None = getattr(request.app.state, "pipeline", None)
+    if admission is None or pipeline is None:
+        raise NotReady("the service is still starting; retry in a moment")
+    try:
+        # Refused before the body is read (uvicorn discards the unread rest and keeps the
+        # connection): an overloaded worker spends no memory on the scans it turns away.
+        ticket = admission.admit(deadline_ms)
+    except Overloaded:
+        REJECTED.labels("expected_wait").inc()
+        raise
+    try:
+        body = await asyncio.wait_for(request.body(), service.settings.body_timeout_s)
+    except TimeoutError:
+        admission.cancel(ticket)
+        raise RequestTimeout(
+            f"the request body did not arrive within {service.settings.body_timeout_s:g} s "
+            "(LIDARSEG_BODY_TIMEOUT_S); send it in one go"
+        ) from None
+    except BaseException:
+        admission.cancel(ticket)
+        raise
+    try:
+        slot = await admission.acquire(ticket)
+    except Overloaded:
+        REJECTED.labels("waited").inc()
+        raise
+    finally:
+        QUEUE_SECONDS.observe(ticket.waited_s)
+    job = SegmentJob(
+        media_type=media_type,
+        response_type=response_type,
         fields=fields,
         sensor=sensor,
         intensity_scale=intensity_scale,
-        response_type=response_type,
         xyz=xyz,
         ego_box=box,
+        request_id=str(state.get("request_id", "")),
     )
-    result = out.result
-    n = int(result.labels.shape[0])
-    state = request_state(request.scope)
-    state["profile"] = result.profile
+    out = await pipeline.run(slot, body, job)
+    del body
+    n = out.points
+    state["profile"] = out.profile
     state["points"] = n
-    POINTS.labels(result.profile).inc(n)
+    POINTS.labels(out.profile).inc(n)
+    timing = {"queue": ticket.waited_s * 1e3, **out.timing_ms}
     observe_stages(out.timing_ms)
     headers = {
-        "X-Sensor-Profile": result.profile,
-        "X-Profile-Version": str(result.version) if result.version is not None else "",
-        "X-Intensity-Scale": _format_scale(result.features.intensity_scale),
-        "X-Routing": out.decision.reason,
+        "X-Sensor-Profile": out.profile,
+        "X-Profile-Version": str(out.version) if out.version is not None else "",
+        "X-Intensity-Scale": _format_scale(out.intensity_scale),
+        "X-Routing": out.routing,
         "X-Points": str(n),
-        "Server-Timing": ", ".join(f"{k};dur={v:.3f}" for k, v in out.timing_ms.items()),
+        "Server-Timing": ", ".join(f"{k};dur={v:.3f}" for k, v in timing.items()),
         "Vary": "Accept",
     }
     return Response(out.content, media_type=out.media_type, headers=headers)

@@ -1,0 +1,174 @@
+"""Bounded work per worker: a fixed number of pipeline slots and a bounded wait for one.
+
+A scan is *admitted* only when its expected wait for a slot is within the bound
+(``LIDARSEG_MAX_QUEUE_MS``, or less with the client's ``X-Deadline-Ms``); otherwise it gets
+503 with ``Retry-After`` at once. An admitted scan that has still not got a slot when its bound
+runs out gets the same 503 (estimates can be wrong; the bound holds anyway). So the scans a
+worker holds are at most ``slots`` running plus ``max_waiting`` waiting, whatever the number of
+clients, and nothing waits longer than the bound.
+
+Everything here runs on the event loop thread (no locks): slots are handed over in FIFO order.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+import time
+from dataclasses import dataclass
+
+from app.errors import InvalidParameter, Overloaded
+
+#: Largest ``X-Deadline-Ms`` accepted (one hour).
+MAX_DEADLINE_MS = 3_600_000
+
+
+def parse_deadline_ms(value: str | None) -> float | None:
+    """``X-Deadline-Ms`` as milliseconds (None when absent); InvalidParameter when not a whole
+    number of milliseconds in 1..3,600,000."""
+    if value is None:
+        return None
+    text = value.strip()
+    # ASCII digits only: str.isdigit() also accepts "²", which int() refuses.
+    if not (text.isascii() and text.isdigit()) or not 1 <= int(text) <= MAX_DEADLINE_MS:
+        shown = text if len(text) <= 20 else text[:17] + "..."
+        raise InvalidParameter(
+            f"header X-Deadline-Ms must be a whole number of milliseconds from 1 to "
+            f"{MAX_DEADLINE_MS}, got {shown!r}"
+        )
+    return float(int(text))
+
+
+@dataclass
+class Ticket:
+    """One admitted scan: when it arrived and how long it may wait for a slot (seconds)."""
+
+    arrived: float
+    max_wait_s: float
+    #: Set by ``acquire``: the slot (-1 before) and how long it waited for it (seconds).
+    slot: int = -1
+    waited_s: float = 0.0
+
+
+class Admission:
+    """``slots`` pipeline slots shared by the scans of one worker, with a bounded wait.
+
+    Args:
+        slots: pipeline slots (>= 1).
+        max_wait_s: the default bound on the wait for a slot (seconds).
+        max_waiting: scans admitted but not yet holding a slot, at most.
+        prior_service_s: service time assumed before any scan was measured (seconds).
+    """
+
+    #: Weight of the newest scan in the running service-time estimate.
+    EWMA_WEIGHT = 0.2
+
+    def __init__(self, slots: int, max_wait_s: float, max_waiting: int,
+                 prior_service_s: float = 0.03) -> None:
+        if slots < 1 or max_waiting < 0 or max_wait_s <= 0:
+            raise ValueError("slots >= 1, max_waiting >= 0 and max_wait_s > 0 are required")
+        self.slots = slots
+        self.max_wait_s = max_wait_s
+        self.max_waiting = max_waiting
+        self.service_s = prior_service_s
+        self._free: list[int] = list(range(slots - 1, -1, -1))
+        self._waiters: collections.deque[asyncio.Future[int]] = collections.deque()
+        #: Admitted scans not yet holding a slot (their bodies may still be arriving).
+        self.pending = 0
+
+    # ------------------------------------------------------------------ state
+    @property
+    def busy(self) -> int:
+        """Slots in use (running a scan, or being replaced)."""
+        return self.slots - len(self._free)
+
+    @property
+    def waiting(self) -> int:
+        return sum(1 for w in self._waiters if not w.done())
+
+    def expected_wait_s(self) -> float:
+        """Expected wait for a slot of a scan that arrives now (seconds): every admitted scan
+        ahead of it, at the current service-time estimate, shared by the slots."""
+        ahead = self.pending + self.busy
+        if ahead < self.slots:
+            return 0.0
+        return (ahead - self.slots + 1) * self.service_s / self.slots
+
+    def _refuse(self, expected_s: float, bound_s: float) -> Overloaded:
+        return Overloaded(
+            f"the server is at capacity: this scan would wait about {expected_s * 1e3:.0f} ms "
+            f"for the pipeline, more than the {bound_s * 1e3:.0f} ms allowed; retry later",
+            retry_after_s=math.ceil(max(1.0, expected_s)),
+        )
+
+    # ------------------------------------------------------------------ protocol
+    def admit(self, deadline_ms: float | None = None) -> Ticket:
+        """Admit a scan arriving now, or raise :class:`Overloaded` at once.
+
+        ``deadline_ms``: the client's whole budget for the answer (``X-Deadline-Ms``); the
+        wait may then use only what the expected service time leaves of it.
+        """
+        now = time.monotonic()
+        bound = self.max_wait_s
+        if deadline_ms is not None:
+            bound = min(bound, deadline_ms / 1e3 - self.service_s)
+        expected = self.expected_wait_s()
+        if self.pending >= self.max_waiting + max(0, self.slots - self.busy) or expected > bound:
+            raise self._refuse(expected, max(bound, 0.0))
+        self.pending += 1
+        return Ticket(arrived=now, max_wait_s=bound)
+
+    def cancel(self, ticket: Ticket) -> None:
+        """Give up an admitted ticket that never asked for a slot (e.g. its body failed)."""
+        if ticket.slot < 0:
+            self.pending -= 1
+            ticket.slot = -2
+
+    async def acquire(self, ticket: Ticket) -> int:
+        """A slot for ``ticket``, within what is left of its wait bound, else Overloaded.
+
+        The bound counts from the ticket's arrival, so a slow upload uses it up too;
+        ``ticket.waited_s`` is the time spent here (the queue time).
+        """
+        asked = time.monotonic()
+        try:
+            if self._free and not self.waiting:
+                ticket.slot = self._free.pop()
+                return ticket.slot
+            left = ticket.max_wait_s - (time.monotonic() - ticket.arrived)
+            if left <= 0:
+                raise self._refuse(self.expected_wait_s(), ticket.max_wait_s)
+            fut: asyncio.Future[int] = asyncio.get_running_loop().create_future()
+            self._waiters.append(fut)
+            got = False
+            try:
+                await asyncio.wait({fut}, timeout=left)
+                got = fut.done() and not fut.cancelled()
+            finally:
+                if not got:
+                    # Timed out, or cancelled (the client went away): a slot handed over in
+                    # the meantime goes on to the next waiter.
+                    if fut.done() and not fut.cancelled():
+                        self.release(fut.result(), None)
+                    else:
+                        fut.cancel()  # release() skips cancelled waiters
+            if not got:
+                raise self._refuse(self.expected_wait_s(), ticket.max_wait_s)
+            ticket.slot = fut.result()
+            return ticket.slot
+        finally:
+            self.pending -= 1
+            ticket.waited_s = time.monotonic() - asked
+
+    def release(self, slot: int, service_s: float | None) -> None:
+        """Give ``slot`` back (to the first waiter, else the free list); ``service_s`` is the
+        scan's service time for the estimate (None: not representative, e.g. a failure)."""
+        if service_s is not None and service_s > 0:
+            self.service_s += self.EWMA_WEIGHT * (service_s - self.service_s)
+        while self._waiters:
+            fut = self._waiters.popleft()
+            if not fut.done():
+                fut.set_result(slot)
+                return
+        self._free.append(slot)
