@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -67,7 +68,11 @@ def _scan_files(target: Path) -> list[Path]:
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from app.api.protocol import LimitedHttpToolsProtocol
+
     os.environ["LIDARSEG_STORE"] = str(_store(args.store).resolve())
+    # The workers share the machine's cores: each sizes its pipeline slots from this.
+    os.environ["LIDARSEG_SERVER_WORKERS"] = str(max(1, args.workers))
     if args.workers > 1 and "PROMETHEUS_MULTIPROC_DIR" not in os.environ:
         # Each worker writes its metrics here; /metrics aggregates them (prometheus-client).
         os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="lidarseg-metrics-")
@@ -80,6 +85,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         workers=args.workers,
         log_level=settings.log_level,
         access_log=False,  # the app writes its own structured request log
+        # Head size / header count / head timeout / open-connection limits (app/api/protocol.py).
+        http=LimitedHttpToolsProtocol,
+        # SIGTERM: in-flight requests get this long, then the worker exits (the pipeline
+        # children with it), well inside an orchestrator's grace period.
+        timeout_graceful_shutdown=max(1, math.ceil(settings.graceful_shutdown_s)),
     )
     return 0
 

@@ -1,8 +1,11 @@
-"""Request body size limit for every route, enforced before the application reads the body.
+"""Request body limits for every route, enforced before the application reads the body.
 
 A pure ASGI middleware (no request object, no buffering): a declared ``Content-Length`` over the
 limit is refused with 413 before a single body byte is read; a chunked body (no length) is
 counted as it streams through ``receive`` and aborted with 413 as soon as it passes the limit.
+Every 413 closes the connection (``Connection: close``): the rest of the body is never read.
+A ``Content-Encoding`` other than ``identity`` is refused with 415 the same way: a gzip body
+read as raw floats gave garbage labels with a 200, and decoding it would need limits of its own.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.metrics import count_error
 from app.errors import PayloadTooLarge
+from app.formats._common import quoted
 
 
 class BodyTooLarge(PayloadTooLarge):
@@ -54,6 +58,15 @@ async def send_json_error(send: Send, status: int, message: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
+def unsupported_encoding(value: str | None) -> str | None:
+    """The first content coding of a ``Content-Encoding`` value that is not ``identity``."""
+    for token in (value or "").split(","):
+        token = token.strip().lower()
+        if token and token != "identity":
+            return token
+    return None
+
+
 class BodyLimitMiddleware:
     """Refuse request bodies larger than ``max_body_bytes`` with 413 ``{"error": ...}``."""
 
@@ -68,7 +81,17 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         limit = self.max_body_bytes
-        declared = (Headers(scope=scope).get("content-length") or "").strip()
+        headers = Headers(scope=scope)
+        coding = unsupported_encoding(",".join(headers.getlist("content-encoding")))
+        if coding is not None:
+            count_error("unsupported_media_type")
+            await send_json_error(
+                send, 415,
+                f"Content-Encoding {quoted(coding, 40)} is not supported; send the body "
+                "uncompressed (identity)",
+            )
+            return
+        declared = (headers.get("content-length") or "").strip()
         # ASCII digits only: str.isdigit() also accepts "²" and the like, which int() refuses.
         if declared.isascii() and declared.isdigit() and int(declared) > limit:
             count_error("payload_too_large")
