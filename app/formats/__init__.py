@@ -7,6 +7,12 @@ ascii), ``pcd`` (``.pcd``, ``application/x-pcd``). Every decoder returns an
 ``BadInput``, a wrong parameter ``InvalidParameter``, too many points ``PayloadTooLarge``, an
 unknown type or extension ``UnsupportedMediaType``.
 
+Only the client's faults are domain errors. Each decoder turns the library exceptions that
+mean "this file is malformed" into ``BadInput`` where it calls the library, and only those (each
+call site lists them). Anything else — a decoder bug, a MemoryError — is
+:class:`DecoderFailure`, an internal error (HTTP 500 with the request id only, counted as
+``lidarseg_errors_total{kind="decoder_failure"}``), never a 400 that blames the client.
+
 Non-finite coordinates and intensities (NaN, inf, 1e30) are data, decoded as they are; the
 pipeline gives such points label 0.
 """
@@ -24,7 +30,6 @@ from app.formats._common import (
     INTENSITY_ALIASES,
     KNOWN_FIELDS,
     as_byte_view,
-    describe_exception,
     quoted,
 )
 from app.formats.labels import (
@@ -47,6 +52,7 @@ __all__ = [
     "LABEL_MEDIA_TYPE",
     "MEDIA_TYPES",
     "MEDIA_TYPE_ALIASES",
+    "DecoderFailure",
     "decode_labels",
     "decode_scan",
     "encode_labels",
@@ -85,12 +91,6 @@ _DECODERS: dict[str, Callable[..., Scan]] = {
     "npy": npy.decode,
     "ply": ply.decode,
     "pcd": pcd.decode,
-}
-_DESCRIPTIONS = {
-    "kitti": "little-endian float32 rows of x,y,z,intensity (a KITTI .bin)",
-    "npy": "an (N, >=4) float array or a structured array with x,y,z,intensity",
-    "ply": "a PLY file with x,y,z,intensity vertex properties",
-    "pcd": "a PCD file with x,y,z,intensity fields",
 }
 
 
@@ -143,6 +143,24 @@ def media_type_for_path(path: str | os.PathLike[str]) -> str:
     return _FORMAT_MEDIA_TYPE[format_for_path(path)]
 
 
+class DecoderFailure(RuntimeError):
+    """A decoder failed for a reason that is not the body's fault (a bug, memory exhausted).
+
+    Not a domain error: the HTTP layer answers 500 with the request id only and logs the
+    cause (``__cause__``); ``error_kind`` is the ``kind`` label of the error counter.
+    """
+
+    error_kind = "decoder_failure"
+
+    def __init__(self, fmt: str) -> None:
+        super().__init__(f"the {fmt} decoder failed")
+        self.fmt = fmt
+
+    def __reduce__(self) -> tuple[type[DecoderFailure], tuple[str]]:
+        # Rebuilt from the format, not the message (a pipeline slot may pickle it).
+        return DecoderFailure, (self.fmt,)
+
+
 def _decode(
     body: bytes | bytearray | memoryview,
     fmt: str,
@@ -155,12 +173,9 @@ def _decode(
     except LidarSegError:
         raise
     except Exception as exc:
-        # Safety net: the decoders check what they can before calling numpy/plyfile/pypcd4,
-        # but a corrupt body must never surface as a 500.
-        raise BadInput(
-            f"the {fmt} body could not be decoded ({describe_exception(exc)}); send "
-            f"{_DESCRIPTIONS[fmt]}"
-        ) from exc
+        # Every library exception that means "malformed file" became BadInput at its call
+        # site; what is left is ours (or the machine's), so it must not be blamed on the client.
+        raise DecoderFailure(fmt) from exc
 
 
 def decode_scan(

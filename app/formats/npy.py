@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import math
+import tokenize
 from collections.abc import Sequence
 
 import numpy as np
@@ -31,6 +32,12 @@ from app.formats._common import (
 from app.scan import Scan
 
 _NUMERIC_KINDS = "fiu"
+#: What numpy's header reader raises on a malformed header (checked on mutated and hand-made
+#: headers): ValueError (wrong magic, short file, not a dict, wrong keys, bad shape or descr,
+#: undecodable text), SyntaxError (``ast.literal_eval`` of a header that is no literal) and
+#: tokenize.TokenError (numpy re-tokenises a 1.0/2.0 header that failed to parse, in case it
+#: came from Python 2, and unbalanced brackets fail there).
+_BAD_HEADER = (ValueError, SyntaxError, tokenize.TokenError)
 _EXPECTED = "an (N, >=4) float array or a structured array with fields x, y, z, intensity"
 
 
@@ -57,7 +64,7 @@ def _read_header(fp: io.BytesIO) -> tuple[tuple[int, ...], np.dtype]:
             )
     except BadInput:
         raise
-    except Exception as exc:
+    except _BAD_HEADER as exc:
         raise BadInput(
             f"the NPY header is invalid ({describe_exception(exc)}); send {_EXPECTED} "
             "saved with numpy.save"
@@ -139,7 +146,7 @@ def decode(
     fp.seek(0)
     try:
         array = np.load(fp, allow_pickle=False)
-    except Exception as exc:
+    except ValueError as exc:  # the header passed the checks above: short or odd data only
         raise BadInput(
             f"the NPY body could not be read ({describe_exception(exc)}); send {_EXPECTED}"
         ) from exc

@@ -18,6 +18,7 @@ import re
 import struct
 from collections.abc import Sequence
 
+import lzf
 import numpy as np
 from pypcd4 import Encoding, MetaData, PointCloud
 from pypcd4.pypcd4 import HEADER_PATTERN, NUMPY_TYPE_TO_PCD_TYPE, PCD_TYPE_TO_NUMPY_TYPE
@@ -98,7 +99,7 @@ def _row_dtype(meta: MetaData) -> np.dtype:
     """pypcd4's structured dtype of one point (the header must already be validated)."""
     try:
         return meta.build_dtype()
-    except Exception as exc:
+    except ValueError as exc:  # numpy refuses the record (types were checked: names only)
         raise BadInput(
             f"the PCD fields do not form a valid record ({describe_exception(exc)}); "
             "give every field a unique name"
@@ -110,7 +111,10 @@ def _parse_header(fp: io.BytesIO) -> tuple[MetaData, list[str]]:
     lines = _header_lines(fp)
     try:
         meta = MetaData.parse_header(lines)
-    except Exception as exc:
+    except (ValueError, IndexError) as exc:
+        # ValueError: int() / float() of a header value, or pydantic's ValidationError (a
+        # ValueError) for a value out of range; IndexError: a keyword followed by no value
+        # that pypcd4's pattern still matches ("WIDTH  ,5").
         errors = getattr(exc, "errors", None)
         if callable(errors):
             first = errors()[0]
@@ -197,12 +201,36 @@ def _check_data_size(body: memoryview, offset: int, meta: MetaData) -> None:
                 f"the compressed PCD block claims to expand {compressed} bytes to "
                 f"{uncompressed}, more than LZF can; the file is corrupt"
             )
+        _check_lzf(body[offset + 8 : offset + 8 + compressed], uncompressed)
     else:  # ascii: every point needs at least 2 characters ("0 ") per column
         if meta.points * 2 * sum(meta.count) - 1 > available:
             raise BadInput(
                 f"the PCD header claims {meta.points} points but only {available} bytes of "
                 "ascii data follow; the file is truncated or its header is wrong"
             )
+
+
+def _check_lzf(block: memoryview, uncompressed: int) -> None:
+    """Refuse a compressed block that does not decompress to exactly ``uncompressed`` bytes.
+
+    pypcd4 cannot say so itself: python-lzf returns None for data that expands to more than
+    asked (pypcd4 then fails with a TypeError on ``len(None)``) and raises ValueError for a
+    corrupt stream. Checked here, the block costs one more decompression (the budget: a
+    compressed block of at most the body size, expanding at most ~100x, checked above).
+    """
+    try:
+        out = lzf.decompress(bytes(block), uncompressed)
+    except ValueError as exc:  # "error in compressed data"
+        raise BadInput(
+            f"the compressed PCD data could not be decoded ({describe_exception(exc)}); "
+            "the file is corrupt"
+        ) from exc
+    if out is None or len(out) != uncompressed:
+        got = f"more than {uncompressed}" if out is None else str(len(out))
+        raise BadInput(
+            f"the compressed PCD block expands to {got} bytes, not the {uncompressed} its "
+            "size prefix claims; the file is corrupt"
+        )
 
 
 def decode(
@@ -236,7 +264,7 @@ def decode(
     fp.seek(0)
     try:
         cloud = PointCloud.from_fileobj(fp)  # type: ignore[arg-type]  # any binary file object
-    except Exception as exc:
+    except ValueError as exc:  # ascii values that are no numbers of their type, wrong columns
         raise BadInput(
             f"the PCD data could not be decoded ({describe_exception(exc)}); send {_EXPECTED}"
         ) from exc

@@ -17,7 +17,7 @@ import io
 from collections.abc import Sequence
 
 import numpy as np
-from plyfile import PlyData, PlyElement, PlyListProperty
+from plyfile import PlyData, PlyElement, PlyListProperty, PlyParseError
 
 from app.errors import BadInput, InvalidParameter
 from app.formats._common import (
@@ -63,7 +63,9 @@ def _split_header(body: memoryview) -> tuple[PlyData, int]:
         # plyfile's header parser (PlyData.read minus the data): it knows every PLY type name
         # and rejects unknown ones. Fed only the header bytes, it cannot wander into the data.
         ply = PlyData._parse_header(io.BytesIO(head[:data_start]))
-    except Exception as exc:
+    except (PlyParseError, ValueError) as exc:
+        # PlyHeaderParseError for a malformed line or unknown type; ValueError for two
+        # elements or properties of one name and (UnicodeDecodeError) a non-ASCII header.
         raise BadInput(
             f"the PLY header is invalid ({describe_exception(exc)}); send {_EXPECTED}"
         ) from exc
@@ -156,7 +158,7 @@ def _ascii_vertices(
             ndmin=1,
             comments=None,
         )
-    except Exception as exc:
+    except ValueError as exc:  # a token that is not a number of its type, a wrong column count
         raise BadInput(
             f"the ascii PLY vertex data is malformed ({describe_exception(exc)}); each vertex "
             "line must hold one number per vertex property"

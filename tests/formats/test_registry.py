@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import app.formats as formats
 from app.errors import BadInput, InvalidParameter, UnsupportedMediaType
 from app.formats import (
     DEFAULT_FIELDS,
@@ -143,15 +142,6 @@ def test_read_scan_directory(tmp_path: Path) -> None:
 def test_write_scan_to_an_impossible_path(tmp_path: Path) -> None:
     with pytest.raises(InvalidParameter, match="cannot write scan"):
         write_scan(tmp_path / "missing" / "scan.bin", make_scan(3))
-
-
-def test_unexpected_library_errors_become_bad_input(monkeypatch: pytest.MonkeyPatch) -> None:
-    def explode(*args: object, **kwargs: object) -> None:
-        raise ValueError("buffer is smaller than requested size")
-
-    monkeypatch.setitem(formats._DECODERS, "npy", explode)
-    with pytest.raises(BadInput, match=r"npy body could not be decoded.*buffer is smaller"):
-        decode_scan(b"\x93NUMPY", "application/x-npy")
 
 
 def test_non_finite_values_are_data_in_every_format() -> None:
