@@ -74,7 +74,7 @@ class Assessment:
 
     @property
     def matches(self) -> bool:
-        return self.structure is not None and self.structure.ok and self.units_ok
+        return self.structure is not None and self.structure.ok is True and self.units_ok
 
     def candidate(self) -> dict[str, Any]:
         """The ``candidates`` entry of a refusal."""
@@ -82,7 +82,7 @@ class Assessment:
         why = []
         if self.structure is None:
             why.append("its beam layout is unknown, name it with sensor= to use it")
-        elif not self.structure.ok:
+        elif self.structure.ok is not True:
             why.append(self.structure.detail)
         if not self.units_ok:
             why.append(f"{self.units_seen} is not in {self.units} units")
@@ -99,14 +99,14 @@ def compare(structure: ScanStructure, layout: BeamLayout) -> Match:
         if layout.columns and layout.family == "ouster" and structure.grid.cols != layout.columns:
             # Another lidar mode of the same sensor: the beams are what matter, say so.
             m = compare_rows(structure.row_elevations, layout)
-            return Match(m.ok, m.detail + f" ({structure.grid.cols} columns, the metadata's "
+            return Match(m.ok, m.detail + f" ({structure.grid.cols} columns, the layout's "
                                           f"mode has {layout.columns})")
         return compare_rows(structure.row_elevations, layout)
     if structure.ring_elevations is not None:
         return compare_rows(structure.ring_elevations, layout)
     if structure.cloud_elevations is not None:
         return compare_cloud(structure.cloud_elevations, layout)
-    return Match(False, "no returns to compare")
+    return Match(None, "no returns to compare")
 
 
 def assess(
@@ -164,6 +164,11 @@ def route(
     found = [assess(n, p, structure, scan, evidence, check_units=intensity_scale is None)
              for n, p in profiles.items()]
     matches = [a for a in found if a.matches]
+    if not matches and all(a.structure is None or a.structure.ok is None for a in found):
+        # A handful of returns (a degenerate upload): no sensor can be told from them, and
+        # refusing would not make them labelable; said so in the decision.
+        return _no_returns_decision(profiles, structure.grid,
+                                    f"too few returns ({structure.returns}) to tell the sensor")
     if matches:
         return RoutingDecision(matches[0].name,
                                _reason(structure, matches[0], [a.name for a in matches[1:]]),
@@ -191,7 +196,7 @@ def check_explicit(
         return RoutingDecision(name, "explicit", structure.grid)
     a = assess(name, profile, structure, scan, evidence, check_units=intensity_scale is None)
     problems = []
-    if a.structure is not None and not a.structure.ok:
+    if a.structure is not None and a.structure.ok is False:
         problems.append(a.structure.detail)
     if not a.units_ok:
         problems.append(f"{a.units_seen} is not in {a.units} units")

@@ -62,5 +62,5 @@ class OusterFrames:
                 stamp = int(ts[ts > 0].min()) if (ts > 0).any() else None
             except Exception:
                 stamp = None
-            yield RecordedScan(n, self.converter(frame), (h, w), stamp, "os_sensor")
+            yield RecordedScan(n, self.converter(frame), (h, w), stamp, "os_lidar")
             n += 1

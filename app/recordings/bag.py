@@ -204,7 +204,8 @@ class PointCloudBagWriter:
         arr["label"] = labels
         if ring is not None:
             arr["ring"] = np.asarray(ring).astype(np.uint16)
-        fields = [ts["sensor_msgs/msg/PointField"](name=a, offset=dt.fields[a][1], datatype=c,
+        offsets = {a: int(dt.fields[a][1]) for a, _, _ in names} if dt.fields else {}
+        fields = [ts["sensor_msgs/msg/PointField"](name=a, offset=offsets[a], datatype=c,
                                                    count=1) for a, _, c in names]
         h, w = rec.shape if rec.shape is not None else (1, n)
         stamp = rec.stamp_ns if rec.stamp_ns is not None else rec.index * 100_000_000

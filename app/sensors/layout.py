@@ -14,9 +14,10 @@ chooses a profile only when the scan's structure matches its layout:
 Thresholds, measured on the shared real scans (``tests/sensors/test_routing_data.py``): rows
 match when the median |Δ| is at most 0.6° and 90 % are within 1.5° (the ouster-sdk OS1-64
 frame against the RELLIS OS1-64, two units of one model: median 0.42°, p90 0.55°; the nuScenes
-HDL-32E rings against the VLP-32C: median 7.5°); clouds match when both shares are at least 0.6 (the RELLIS VLP-32C
-against its layout: 1.00 / 0.94, the nuScenes HDL-32E against the driver's 32db.yaml: 0.78 /
-0.81; the best wrong pair, the VLP-32C against an HDL-64E: 0.60 / 0.27). A dense layout
+HDL-32E rings against the VLP-32C: median 7.5°); clouds match when both shares are at least
+0.6 (the RELLIS VLP-32C against its layout: 1.00 / 0.94, the nuScenes HDL-32E against the
+driver's 32db.yaml: 0.78 / 0.81; the best wrong pair, the VLP-32C against an HDL-64E: 0.60 /
+0.27). A dense layout
 (HDL-64E, beams 0.35-0.5° apart) is near every elevation, so the first share says little
 (SemanticKITTI against its own measured layout: 0.47): it also matches when at least 90 % of
 its beams are seen and at most 1 % of the returns lie more than 1° beyond its span
@@ -112,7 +113,9 @@ class BeamLayout(BaseModel):
 class Match:
     """How a scan's structure compares with one layout."""
 
-    ok: bool
+    #: True: matches; False: contradicts; None: too little data to tell (routing never
+    #: chooses on it, an explicit sensor= is not refused on it).
+    ok: bool | None
     #: What was compared and the numbers ("rows: median |Δ| 0.17°, p90 0.41°").
     detail: str
 
@@ -128,7 +131,8 @@ def compare_rows(measured_deg: npt.ArrayLike, layout: BeamLayout) -> Match:
         return Match(False, f"{m.size} beams seen, {layout.beams} expected")
     have = np.isfinite(m)
     if have.sum() < max(3, layout.beams // 4):
-        return Match(False, "too few rows with returns to compare elevations")
+        return Match(None, f"{layout.beams} beams, too few rows with distant returns to "
+                           "compare elevations")
     d = np.abs(m[have] - layout.row_elevations()[have])
     med, p90 = float(np.median(d)), float(np.percentile(d, 90))
     ok = med <= ROW_MEDIAN_TOL_DEG and p90 <= ROW_P90_TOL_DEG
@@ -156,7 +160,7 @@ def compare_cloud(elevations_deg: npt.NDArray[np.float64], layout: BeamLayout) -
             lasers' offsets from the origin do not matter (the caller takes R > 5 m).
     """
     if elevations_deg.size < CLOUD_MIN_BEAM_RETURNS * 4:
-        return Match(False, "too few returns to compare elevations")
+        return Match(None, "too few distant returns to compare elevations")
     beams = np.sort(layout.row_elevations())
     tol = beam_tolerances(beams)
     e = np.sort(elevations_deg)

@@ -21,6 +21,7 @@ carry both channels (returns beyond 6 m with reflectivity 1-100) the median of
 
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Mapping
 from typing import Any
@@ -73,7 +74,7 @@ def sensor_info(metadata: str | bytes | Mapping[str, Any]) -> Any:
         text = metadata
     try:
         parsed = json.loads(text)
-    except ValueError as exc:
+    except json.JSONDecodeError as exc:
         raise InvalidParameter(
             f"the Ouster metadata is not valid JSON ({exc.msg} at line {exc.lineno}); send the "
             "sensor's metadata file as the sensor or ouster-sdk wrote it"
@@ -149,7 +150,9 @@ def layout_from_metadata(metadata: str | bytes | Mapping[str, Any]) -> BeamLayou
 class FrameConverter:
     """ouster-sdk ``LidarFrame`` -> :class:`Scan` for one sensor (the XYZ table built once).
 
-    The scan is the frame as the sensor sends it (staggered), flattened row-major: point
+    Coordinates: metres in Ouster's lidar frame (the sensor frame less its fixed
+    ``lidar_to_sensor_transform``). The scan is the frame as the sensor sends it (staggered),
+    flattened row-major: point
     ``row * W + col`` is pixel [row, col] of ``XYZLut(info)(frame)``, so labels come back in
     exactly the layout the SPEC asks for. Grid ``(H, W, "beam-major")``; pixels without a return
     (RANGE 0) are at the origin. Dual-return frames: the first (strongest) return.
@@ -159,7 +162,13 @@ class FrameConverter:
         self.info = info
         self.layout = layout_from_info(info)
         self.channel = channel or self.layout.intensity_channel
-        self._lut = _sdk().XYZLut(info)
+        # Points in the lidar frame (ouster-sdk's sensor frame less lidar_to_sensor_transform,
+        # a fixed 36-38 mm lift on OS sensors): from the sensor frame, an OS2-128 row's
+        # elevations spread over 0.6 of the 0.17° beam gap (the range image does not look like
+        # one, measured on the OS2-128 pcap); from the lidar frame 0.3 of it.
+        lidar_info = copy.copy(info)
+        lidar_info.lidar_to_sensor_transform = np.eye(4)
+        self._lut = _sdk().XYZLut(lidar_info)
         self.h = int(info.format.pixels_per_column)
         self.w = int(info.format.columns_per_frame)
 

@@ -35,6 +35,7 @@ OUSTER_SHAPES: tuple[tuple[int, int], ...] = tuple(
 #: Returns closer than this are left out of the cloud elevations (laser offsets, the vehicle).
 CLOUD_MIN_RANGE_M = 5.0
 CLOUD_MAX_SAMPLES = 50_000
+ROW_MIN_RANGE_M = 2.0
 ORDERS: tuple[GridOrder, ...] = ("beam-major", "column-major")
 
 
@@ -108,7 +109,9 @@ def row_elevations(xyz: npt.NDArray[np.float32], grid: Grid) -> npt.NDArray[np.f
     with np.errstate(invalid="ignore", over="ignore"):
         r = np.sqrt(np.sum(img * img, axis=2))
         el = np.degrees(np.arcsin(np.clip(img[..., 2] / np.where(r > 0, r, np.nan), -1, 1)))
-    el[~(np.isfinite(r) & (r > 0.5))] = np.nan
+    # Beyond 2 m only: the beams' origins sit 1-3 cm off the sensor's (Ouster
+    # lidar_origin_to_beam_origin), which tilts the elevation of near returns by up to ~1.5°.
+    el[~(np.isfinite(r) & (r > ROW_MIN_RANGE_M))] = np.nan
     out = np.full(grid.rows, np.nan)
     have = np.isfinite(el).sum(axis=1) >= 2
     if have.any():
@@ -151,8 +154,12 @@ def measure(scan: Scan, profiles: Iterable[SensorProfile] = ()) -> ScanStructure
     returns = int(np.count_nonzero(finite))
     if returns == 0:
         return ScanStructure(n, 0)
-    grids = [scan.grid] if scan.grid is not None else candidate_grids(n, profiles)
-    for grid in grids:
+    if scan.grid is not None:
+        # Given by the reader (an Ouster recording's metadata) or the client: trusted as the
+        # layout; its rows are still compared with the profile's beams.
+        return ScanStructure(n, returns, grid=scan.grid,
+                             row_elevations=row_elevations(xyz, scan.grid))
+    for grid in candidate_grids(n, profiles):
         if grid_is_plausible(xyz, grid):
             return ScanStructure(n, returns, grid=grid, row_elevations=row_elevations(xyz, grid))
     ring = scan.extra.get("ring")
@@ -205,7 +212,8 @@ def units_compatible(profile: SensorProfile, intensity: npt.NDArray[np.float32],
     peak = ev.peak * scale
     integral = ev.integral or scale != 1.0
     limit = profile.max_raw_intensity
-    seen = (f"intensity up to {ev.peak:g}" + (" (integers)" if ev.integral else "")
+    kind = " (8-bit integers)" if ev.integral and ev.peak <= 255 else " (integers)"
+    seen = (f"intensity up to {ev.peak:g}" + (kind if ev.integral else "")
             + (f", read as raw / {scale:g}" if scale != 1.0 else ""))
     if peak > limit * (1 + 1e-6):
         return False, seen

@@ -1,0 +1,197 @@
+"""Recordings from the CLI: every shared Ouster recording, PointCloud2 bags, registration."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.recordings import RecordedScan, open_recording
+from app.recordings.bag import PointCloudBagWriter
+from app.scan import Scan
+from tests.conftest import DATA_DIR, RELLIS_VLP_SCAN, REPO, require
+
+REC = DATA_DIR / "ouster-sdk" / "recordings"
+OS1_128_META = REC / "OS-1-128_v2.3.0_1024x10.json"
+#: (recording, metadata or None (inside), scans, H, W)
+RECORDINGS = [
+    ("OS-0-32-U1_v2.2.0_1024x10.pcap", "OS-0-32-U1_v2.2.0_1024x10.json", 1, 32, 1024),
+    ("OS-0-128-U1_v2.3.0_1024x10.pcap", "OS-0-128-U1_v2.3.0_1024x10.json", 1, 128, 1024),
+    ("OS-1-32-G_v2.1.1_1024x10.pcap", "OS-1-32-G_v2.1.1_1024x10.json", 1, 32, 1024),
+    ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json", 3, 128, 1024),
+    ("OS-2-32-U0_v2.0.0_1024x10.pcap", "OS-2-32-U0_v2.0.0_1024x10.json", 1, 32, 1024),
+    ("OS-2-128-U1_v2.3.0_1024x10.pcap", "OS-2-128-U1_v2.3.0_1024x10.json", 1, 128, 1024),
+    ("OS-0-128_v3.0.1_1024x10_20241017_141645.osf", None, 3, 128, 1024),
+    ("512x10_raw.bag", None, 1, 128, 512),
+]
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Path:
+    return Path(shutil.copytree(REPO / "model_store", tmp_path / "store"))
+
+
+def _digest(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.name != ".lock":
+            h.update(str(p.relative_to(root)).encode() + p.read_bytes())
+    return h.hexdigest()
+
+
+def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize(("name", "meta", "scans", "h", "w"), RECORDINGS)
+def test_every_recording_segments(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, store: Path,
+    tmp_path: Path, name: str, meta: str | None, scans: int, h: int, w: int,
+) -> None:
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    require(REC / name)
+    source = REC / (meta or name)  # an .osf / bag carries its own metadata
+    code, _, err = _run(capsys, "profiles", "create", "new-sensor", "--from", "ouster-os1-64",
+                        "--ouster-metadata", str(source), "--store", str(store))
+    assert code == 0, err
+    out_dir = tmp_path / "labels"
+    args = ["segment", str(REC / name), "--out", str(out_dir), "--store", str(store)]
+    if meta:
+        args += ["--meta", str(REC / meta)]
+    code, out, err = _run(capsys, *args)
+    assert code == 0, err
+    summary = json.loads(out)
+    assert summary["scans"] == scans and summary["profile"] == "new-sensor"
+    files = sorted(out_dir.glob("*.label"))
+    assert [f.name for f in files] == [f"{i:06d}.label" for i in range(scans)]
+    for f in files:
+        labels = np.fromfile(f, dtype="<u4")
+        assert labels.size == h * w
+    # Label 0 exactly where the pixel has no return (RANGE 0), for the last scan.
+    rec = open_recording(REC / name, meta=REC / meta if meta else None)
+    last = list(rec)[-1].scan
+    no_return = ~np.any(last.xyz != 0, axis=1)
+    assert not np.fromfile(files[-1], dtype="<u4")[no_return].any()
+
+
+def test_os1_128_registered_over_http_then_its_pcap(capsys: pytest.CaptureFixture[str],
+                                                    monkeypatch: pytest.MonkeyPatch,
+                                                    store: Path, tmp_path: Path) -> None:
+    """POST /profiles from the OS1-128 metadata, then the OS1-128 pcap picks that profile."""
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from tests.api.helpers import TOKEN, make_settings
+
+    require(OS1_128_META)
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    body = {"name": "os1-128-lab", "from": "ouster-os1-64",
+            "ouster_metadata": json.loads(OS1_128_META.read_text())}
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    with TestClient(create_app(make_settings(store))) as client:
+        assert client.post("/profiles", json=body).status_code in (401, 403)
+        resp = client.post("/profiles", json=body, headers=auth)
+        assert resp.status_code == 201, resp.text
+        doc = resp.json()
+        assert (doc["sensor"], doc["version"]) == ("os1-128-lab", 1)
+        assert doc["report"]["fitted"] == [] and doc["layout"]["beams"] == 128
+        assert doc["layout"]["intensity_channel"] == "REFLECTIVITY"
+        assert client.post("/profiles", json=body, headers=auth).status_code == 409
+        before = _digest(store)
+        bad = dict(body, name="broken", ouster_metadata={"beam_intrinsics": {}})
+        resp = client.post("/profiles", json=bad, headers=auth)
+        assert resp.status_code == 422 and set(resp.json()) == {"error"}
+        resp = client.post("/profiles", content=b'{"name": "x", "from', headers=auth)
+        assert resp.status_code == 400
+        assert _digest(store) == before
+        assert client.get("/profiles/os1-128-lab").json()["active"] == 1
+    code, out, err = _run(capsys, "segment", str(REC / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"),
+                          "--meta", str(OS1_128_META), "--out", str(tmp_path / "l"),
+                          "--store", str(store))
+    assert code == 0, err
+    assert json.loads(out)["profile"] == "os1-128-lab"
+
+
+def test_bad_input_exits_2_and_leaves_the_store(capsys: pytest.CaptureFixture[str],
+                                                store: Path, tmp_path: Path) -> None:
+    require(REC, DATA_DIR / "velodyne-calibration")
+    before = _digest(store)
+    lone = tmp_path / "alone.pcap"  # a pcap without its metadata
+    shutil.copy(REC / "OS-1-32-G_v2.1.1_1024x10.pcap", lone)
+    code, _, err = _run(capsys, "segment", str(lone), "--out", str(tmp_path / "o"),
+                        "--store", str(store))
+    assert code == 2 and "--meta" in err and "Traceback" not in err
+    # No profile for this sensor yet: exit 2 saying how to create one.
+    code, _, err = _run(capsys, "segment", str(REC / "OS-1-32-G_v2.1.1_1024x10.pcap"), "--meta",
+                        str(REC / "OS-1-32-G_v2.1.1_1024x10.json"), "--out",
+                        str(tmp_path / "o"), "--store", str(store))
+    assert code == 2 and "lidarseg profiles create" in err
+    truncated = tmp_path / "t.json"
+    truncated.write_text(OS1_128_META.read_text()[:2000])
+    three = tmp_path / "three.yaml"
+    import yaml
+
+    doc = yaml.safe_load((DATA_DIR / "velodyne-calibration" / "32db.yaml").read_text())
+    doc["lasers"], doc["num_lasers"] = doc["lasers"][:3], 3
+    three.write_text(yaml.safe_dump(doc))
+    malformed = sorted((DATA_DIR / "ouster-sdk" / "metadata-malformed").glob("*.json"))
+    cases = [("--ouster-metadata", truncated), ("--velodyne-calibration", three)] + [
+        ("--ouster-metadata", m) for m in malformed if "incomplete_data_format" not in m.name]
+    for flag, path in cases:
+        code, _, err = _run(capsys, "profiles", "create", "bad", "--from", "ouster-os1-64"
+                            if flag == "--ouster-metadata" else "velodyne-vlp32c", flag,
+                            str(path), "--store", str(store))
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("lidarseg: error:"), err
+    assert _digest(store) == before
+
+
+def _pointcloud_bag(path: Path, scans: list[Scan]) -> None:
+    """A PointCloud2 bag written with rosbags (labels 0: only the points matter here)."""
+    with PointCloudBagWriter(path, topic="/velodyne_points") as w:
+        for i, s in enumerate(scans):
+            w.write(RecordedScan(i, s, None, i * 100_000_000, "velodyne"),
+                    np.zeros(len(s), np.uint32))
+
+
+@pytest.mark.parametrize("suffix", [".bag", "_ros2"])
+def test_pointcloud2_bags(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+                          store: Path, tmp_path: Path, suffix: str) -> None:
+    """PointCloud2 bags of the real VLP-32C scan: routed, one label per point, --write-bag."""
+    require(RELLIS_VLP_SCAN)
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    a = np.fromfile(RELLIS_VLP_SCAN, dtype="<f4").reshape(-1, 4)
+    scan = Scan(a[:, :3], a[:, 3])
+    half = Scan(a[::2, :3], a[::2, 3])
+    bag = tmp_path / f"in{suffix}"
+    _pointcloud_bag(bag, [scan, half])
+    out_bag = tmp_path / f"out{suffix}"
+    code, out, err = _run(capsys, "segment", str(bag), "--out", str(tmp_path / "l"),
+                          "--store", str(store), "--write-bag", str(out_bag))
+    assert code == 0, err
+    summary = json.loads(out)
+    assert summary["scans"] == 2 and summary["profile"] == "velodyne-vlp32c"
+    first = np.fromfile(tmp_path / "l" / "000000.label", dtype="<u4")
+    assert first.size == len(scan)
+    assert np.fromfile(tmp_path / "l" / "000001.label", dtype="<u4").size == len(half)
+    # The written bag: same points, a 'label' field equal to the label files.
+    items = list(open_recording(out_bag))
+    assert len(items) == 2
+    np.testing.assert_array_equal(items[0].scan.xyz, scan.xyz)
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([out_bag]) as reader:
+        conn = reader.connections[0]
+        msg = reader.deserialize(next(reader.messages([conn]))[2], conn.msgtype)
+        assert "label" in [f.name for f in msg.fields]
+        rec = np.frombuffer(msg.data.tobytes(), dtype=np.dtype(
+            {"names": [f.name for f in msg.fields], "offsets": [f.offset for f in msg.fields],
+             "formats": ["<f4"] * 4 + ["<u4"], "itemsize": msg.point_step}))
+        np.testing.assert_array_equal(rec["label"], first)

@@ -1,0 +1,97 @@
+"""Routing on the real scans: a profile only when the scan's structure matches, never silently."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.config import Settings
+from app.errors import InvalidParameter, NoMatchingProfile
+from app.scan import Scan
+from app.service import LidarSegService
+from tests.conftest import DATA_DIR, RELLIS_OS1_SCAN, RELLIS_VLP_SCAN, REPO, require
+
+OUSTER_SDK = DATA_DIR / "ouster-sdk"
+OS1_64_1024 = OUSTER_SDK / "OS-1-64_1024x10_fw20_frame189_xyz_sig65535.bin"
+OS1_32 = OUSTER_SDK / "OS-1-32-G_v2.1.1_1024x10_frame638_xyz_sig65535.bin"
+OS2_128 = OUSTER_SDK / "OS-2-128-U1_v2.3.0_1024x10_frame1259_xyz_sig65535.bin"
+NUSCENES = DATA_DIR / "nuscenes" / "nuscenes_demo_LIDAR_TOP_1532402927647951.pcd.bin"
+KITTI = DATA_DIR / "semantickitti" / "seq00" / "000000.bin"
+
+
+def _scan(path: Path, cols: int = 4, ring: bool = False) -> Scan:
+    require(path)
+    a = np.fromfile(path, dtype="<f4").reshape(-1, cols)
+    return Scan(a[:, :3], a[:, 3], None, {"ring": a[:, 4]} if ring else {})
+
+
+@pytest.fixture(scope="module")
+def svc() -> LidarSegService:
+    s = LidarSegService(Settings(store=REPO / "model_store"))
+    s.start()
+    return s
+
+
+def test_rellis_scans_route_to_their_profiles(svc: LidarSegService) -> None:
+    result, decision = svc.segment(_scan(RELLIS_OS1_SCAN), sensor=None, intensity_scale=None)
+    assert decision.profile == "ouster-os1-64" and result.features.organised
+    assert "organised 64x2048" in decision.reason
+    _, decision = svc.segment(_scan(RELLIS_VLP_SCAN), sensor=None, intensity_scale=None)
+    assert decision.profile == "velodyne-vlp32c"
+
+
+def test_os1_64_1024_frame_is_an_os1_64_range_image(svc: LidarSegService) -> None:
+    """Beam-major 64 x 1024 (ouster-sdk) although the profile was fitted on column-major."""
+    result, decision = svc.segment(_scan(OS1_64_1024), sensor=None, intensity_scale=None)
+    assert decision.profile == "ouster-os1-64"
+    assert decision.grid is not None and decision.grid.order == "beam-major"
+    assert result.features.organised and result.features.intensity_scale == 65535.0
+    # Named explicitly: the same range-image path.
+    result, _ = svc.segment(_scan(OS1_64_1024), sensor="ouster-os1-64", intensity_scale=None)
+    assert result.features.organised
+
+
+@pytest.mark.parametrize(("path", "beams"), [(OS2_128, 128), (OS1_32, 32)])
+def test_other_ouster_frames_get_422_with_candidates(
+    svc: LidarSegService, path: Path, beams: int
+) -> None:
+    with pytest.raises(NoMatchingProfile) as err:
+        svc.segment(_scan(path), sensor=None, intensity_scale=None)
+    assert f"organised {beams} x 1024 beam-major" in str(err.value)
+    assert "POST /profiles" in str(err.value)
+    names = {c["sensor"] for c in err.value.candidates}
+    assert {"ouster-os1-64", "velodyne-vlp32c"} <= names
+    with pytest.raises(InvalidParameter, match=f"{beams} beams seen, 64 expected"):
+        svc.segment(_scan(path), sensor="ouster-os1-64", intensity_scale=None)
+
+
+@pytest.mark.parametrize("ring", [True, False])
+def test_hdl32e_is_not_a_vlp32c(svc: LidarSegService, ring: bool) -> None:
+    scan = _scan(NUSCENES, cols=5, ring=ring)
+    try:
+        _, decision = svc.segment(scan, sensor=None, intensity_scale=None)
+    except NoMatchingProfile as exc:
+        vlp = next(c for c in exc.candidates if c["sensor"] == "velodyne-vlp32c")
+        assert vlp["mismatch"]
+    else:  # only a profile registered with the HDL-32E's own layout may take it
+        assert decision.profile not in ("velodyne-vlp32c", "ouster-os1-64", "velodyne-hdl64e")
+    with pytest.raises(InvalidParameter, match="expects Velodyne VLP-32C"):
+        svc.segment(scan, sensor="velodyne-vlp32c", intensity_scale=None)
+
+
+def test_semantickitti_routes_to_hdl64e(svc: LidarSegService) -> None:
+    scan = _scan(KITTI)
+    if "velodyne-hdl64e" not in svc.registry.serving():
+        with pytest.raises(NoMatchingProfile):
+            svc.segment(scan, sensor=None, intensity_scale=None)
+        pytest.skip("velodyne-hdl64e is not in model_store yet: KITTI correctly refused")
+    _, decision = svc.segment(scan, sensor=None, intensity_scale=None)
+    assert decision.profile == "velodyne-hdl64e"
+
+
+def test_scans_without_returns_are_never_refused(svc: LidarSegService) -> None:
+    zero = Scan(np.zeros((4096, 3), np.float32), np.zeros(4096, np.float32))
+    result, _ = svc.segment(zero, sensor=None, intensity_scale=None)
+    assert not result.labels.any()
