@@ -13,12 +13,13 @@ NOSNIFF = {"X-Content-Type-Options": "nosniff"}
 #: Directives every page shares: nothing else may frame, re-base or post the page anywhere.
 _COMMON = "base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
 
-#: The viewer: its own module scripts only, its own API, drawn images (``data:`` favicon,
-#: canvases). Inline *styles* are allowed because the legend's colour swatches are ``style``
+#: The viewer: its own module scripts only, its own API, its own and ``data:`` images (the
+#: ``data:,`` favicon; the .label download is a navigation to a blob URL, not an image). Inline
+#: *styles* are allowed because the legend's colour swatches are ``style``
 #: attributes that viewer.js writes through ``innerHTML``; scripts stay ``'self'`` only.
 VIEWER_CSP = (
     "default-src 'none'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
-    f"img-src 'self' data: blob:; connect-src 'self'; {_COMMON}"
+    f"img-src 'self' data:; connect-src 'self'; {_COMMON}"
 )
 
 #: A calibration report: no script at all; its one ``<style>`` block and swatch ``style``
