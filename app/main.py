@@ -71,7 +71,6 @@ def create_app(
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         svc = service if service is not None else LidarSegService(cfg)
-        await run_in_threadpool(_start, svc)
         slots = default_slots(cfg)
         # Waiting scans hold their bodies: at most 8 per slot besides the running ones.
         admission = Admission(slots, cfg.max_queue_ms / 1e3, max_waiting=8 * slots)
@@ -81,7 +80,9 @@ def create_app(
             pipeline = ThreadPipeline(svc, slots, admission.release)
         else:
             pipeline = ProcessPipeline(cfg, slots, admission.release)
-        await pipeline.start()
+        # The slots (a forkserver importing the pipeline, then one child per slot) start
+        # while this process loads its own copy of the store.
+        await asyncio.gather(run_in_threadpool(_start, svc), pipeline.start())
         app.state.admission, app.state.pipeline = admission, pipeline
         app.state.service = svc
         task = asyncio.create_task(_reload_loop(svc, cfg.reload_interval_s))

@@ -114,6 +114,12 @@ class Admission:
         if deadline_ms is not None:
             bound = min(bound, deadline_ms / 1e3 - self.service_s)
         expected = self.expected_wait_s()
+        if deadline_ms is not None and expected > bound and bound < self.max_wait_s:
+            raise Overloaded(
+                f"the answer would take about {(expected + self.service_s) * 1e3:.0f} ms, more "
+                f"than the {deadline_ms:.0f} ms of X-Deadline-Ms; retry later or allow more time",
+                retry_after_s=math.ceil(max(1.0, expected)),
+            )
         if self.pending >= self.max_waiting + max(0, self.slots - self.busy) or expected > bound:
             raise self._refuse(expected, max(bound, 0.0))
         self.pending += 1

@@ -105,6 +105,7 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
         self._head_bytes = 0  # bytes of the url and complete headers
         self._head_lines = 0
         self._refused = False
+        self._message_complete = False  # the current request's body has been parsed
         self._head_timer: asyncio.TimerHandle | None = None
 
     # ------------------------------------------------------------------ helpers
@@ -221,13 +222,28 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
             return
         super().on_body(body)
 
+    def on_message_begin(self) -> None:
+        self._message_complete = False
+        super().on_message_begin()
+
     def on_message_complete(self) -> None:
         if self._refused:
             return
+        self._message_complete = True
+        answered = self.cycle is not None and self.cycle.response_complete
         super().on_message_complete()
+        if answered:
+            # Answered before its body was read (e.g. a 503): the next head starts now.
+            self._next_head()
 
     def on_response_complete(self) -> None:
         super().on_response_complete()
+        if self._message_complete:
+            self._next_head()
+        # else: the rest of this request's body is still arriving (and being discarded); it
+        # must not count as the next request's head.
+
+    def _next_head(self) -> None:
         if self.transport is not None and not self.transport.is_closing() and \
                 not self._refused and not self.pipeline:
             self._arm_head_timer()  # the next request's head has the same deadline
