@@ -1,0 +1,165 @@
+"""Connection-level attacks against a real server process (issue 15), short versions.
+
+The server runs with a 256-file limit (``ulimit -n 256``) and a 1.5 s head timeout. Every
+attack is bounded (a few hundred sockets, a few MiB, a few seconds) and goes to 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import psutil
+import pytest
+
+from tests.api.helpers import OUSTER, kitti_bytes
+from tests.hostile.helpers import OCTET
+from tests.hostile.servers import Server, start_limited, stop_server
+from tests.simulator import SimulatedScan
+
+pytestmark = pytest.mark.e2e
+
+NOFILE = 256
+
+
+@pytest.fixture(scope="module")
+def limited_server(e2e_store_template: tuple[Path, bool],
+                   tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    env = {"LIDARSEG_HEAD_TIMEOUT_S": "1.5", "LIDARSEG_PIPELINE_SLOTS": "1",
+           "LIDARSEG_MAX_BODY_BYTES": str(4 << 20)}
+    srv = start_limited(e2e_store_template, tmp_path_factory.mktemp("conns"), env, NOFILE)
+    try:
+        yield srv
+    finally:
+        stop_server(srv)
+
+
+def _port(server: Server) -> int:
+    return int(server.url.rsplit(":", 1)[1])
+
+
+def _connect(server: Server) -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", _port(server)), timeout=10)
+    return s
+
+
+def _read_status(s: socket.socket) -> bytes:
+    s.settimeout(10)
+    data = b""
+    while b"\r\n" not in data:
+        chunk = s.recv(4096)
+        if not chunk:
+            break
+        data += chunk
+    return data.split(b"\r\n", 1)[0]
+
+
+def _rss_mib(server: Server) -> float:
+    return psutil.Process(server.proc.pid).memory_info().rss / (1 << 20)
+
+
+def test_huge_headers_are_refused_and_memory_stays(limited_server: Server) -> None:
+    """1,024 lines of 1 MiB each (1 GiB) took the worker to 1.31 GB before."""
+    before = _rss_mib(limited_server)
+    s = _connect(limited_server)
+    s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+    line = b"X-Big: " + b"a" * (1 << 20) + b"\r\n"
+    sent = 0
+    with pytest.raises(OSError):  # the server closes the connection long before 1 GiB
+        for _ in range(1024):
+            s.sendall(line)
+            sent += len(line)
+    assert sent < 16 << 20
+    s.close()
+    s = _connect(limited_server)
+    s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n"
+              + b"".join(b"X-%d: 1\r\n" % i for i in range(500)) + b"\r\n")
+    assert _read_status(s) == b"HTTP/1.1 431 Request Header Fields Too Large"
+    s.close()
+    assert _rss_mib(limited_server) < before + 64
+    assert httpx.get(limited_server.url + "/healthz").status_code == 200
+
+
+def test_an_unfinished_head_times_out(limited_server: Server) -> None:
+    s = _connect(limited_server)
+    s.sendall(b"GET / HTTP/1.1\r\n")
+    t0 = time.monotonic()
+    assert _read_status(s) == b"HTTP/1.1 408 Request Timeout"
+    assert time.monotonic() - t0 < 8
+    s.close()
+    idle = _connect(limited_server)  # sends nothing at all: closed without an answer
+    idle.settimeout(10)
+    assert idle.recv(100) == b""
+    idle.close()
+
+
+def test_many_idle_connections_at_a_file_limit(limited_server: Server,
+                                               sim: SimulatedScan) -> None:
+    """300 connections idle after their request line, at ``ulimit -n 256``: the worker keeps
+    serving others, follows a newly published version, and never hits EMFILE."""
+    socks = []
+    for _ in range(300):
+        try:
+            s = _connect(limited_server)
+            s.sendall(b"GET / HTTP/1.1\r\n")
+            socks.append(s)
+        except OSError:
+            pass
+    try:
+        time.sleep(0.5)
+        with httpx.Client(base_url=limited_server.url, timeout=10) as http:
+            for _ in range(10):
+                assert http.get("/healthz").status_code == 200
+            r = http.post("/segment", params={"sensor": OUSTER}, content=kitti_bytes(sim.scan),
+                          headers={"Content-Type": OCTET})
+            assert r.status_code == 200, r.text
+            # The store reload opens files while the sockets are held.
+            profiles = http.get(f"/profiles/{OUSTER}").json()
+            assert profiles["serving"] is not None
+            time.sleep(1.0)  # a few reload polls (every 0.2 s)
+    finally:
+        for s in socks:
+            s.close()
+    log = limited_server.log.read_text(errors="replace")
+    assert "EMFILE" not in log and "Too many open files" not in log
+
+
+def test_content_encoding_and_oversized_chunked_bodies(limited_server: Server) -> None:
+    r = httpx.post(limited_server.url + "/segment", content=b"\x1f\x8b" + b"\0" * 64,
+                   headers={"Content-Type": OCTET, "Content-Encoding": "gzip"})
+    assert r.status_code == 415 and "identity" in r.json()["error"]
+    assert r.headers["connection"] == "close"
+
+    def chunks() -> Iterator[bytes]:
+        for _ in range(64):  # 16 MiB offered, the limit is 4 MiB
+            yield b"\0" * (256 << 10)
+
+    r = httpx.post(limited_server.url + "/segment", content=chunks(),
+                   headers={"Content-Type": OCTET}, timeout=30)
+    assert r.status_code == 413 and r.headers["connection"] == "close"
+
+
+def test_sigterm_ends_the_worker_during_a_scan(e2e_store_template: tuple[Path, bool],
+                                               tmp_path: Path, sim: SimulatedScan) -> None:
+    env = {"LIDARSEG_GRACEFUL_SHUTDOWN_S": "2", "LIDARSEG_PIPELINE_SLOTS": "1"}
+    srv = start_limited(e2e_store_template, tmp_path, env)
+    try:
+        children = psutil.Process(srv.proc.pid).children(recursive=True)
+        assert children  # the forkserver and the slot
+        body = kitti_bytes(sim.scan)
+        with httpx.Client(base_url=srv.url, timeout=30) as http:
+            assert http.post("/segment", params={"sensor": OUSTER}, content=body,
+                             headers={"Content-Type": OCTET}).status_code == 200
+        os.kill(srv.proc.pid, signal.SIGTERM)
+        t0 = time.monotonic()
+        srv.proc.wait(timeout=20)
+        assert time.monotonic() - t0 < 15
+        time.sleep(0.5)
+        assert not [c for c in children if c.is_running() and c.status() != "zombie"]
+    finally:
+        stop_server(srv)
