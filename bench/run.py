@@ -78,6 +78,7 @@ from app.formats import decode_scan  # noqa: E402
 from app.pipeline.segmenter import PROFILE_FILE, Segmenter  # noqa: E402
 from app.profiles import SensorProfile  # noqa: E402
 from app.store import ModelStore  # noqa: E402
+from bench import overload  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 OUSTER = "ouster-os1-64"
@@ -841,6 +842,7 @@ def main(argv: list[str] | None = None) -> int:
         truth = measure_inprocess(runner, stores, bodies, args.repeat)
         measure_http(runner, doc, stores, bodies, truth, work, args)
         measure_reference(runner, doc, stores, args)
+        doc["overload"] = overload.run(args.data, args.store, work)  # issue 15, its own targets
 
     derive(doc)
     doc["machine"]["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
@@ -851,6 +853,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.write_text(json.dumps(doc, indent=2) + "\n")
     print()
     print(table(doc))
+    print(overload.table(doc["overload"]))
     print(f"\nwritten {args.out}\n")
     print("\n".join(why))
     return status

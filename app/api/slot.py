@@ -38,6 +38,8 @@ from app.service import LidarSegService
 log = logging.getLogger("lidarseg.slot")
 
 _PR_SET_PDEATHSIG = 1
+#: Scheduling niceness of a slot relative to its worker (CFS: ~3x less CPU share at 5).
+SLOT_NICE = 5
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 
 
@@ -82,6 +84,10 @@ def slot_main(conn: Connection, settings: Settings, index: int) -> None:
     _die_with_parent(libc)
     # Ctrl-C reaches the whole process group: the parent decides when slots end.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # A little below the event loop's priority: when the cores are all busy, /healthz and the
+    # admission decisions (answers in microseconds) still get their share first.
+    with contextlib.suppress(OSError):
+        os.nice(SLOT_NICE)
     from app.main import configure_logging, tune_allocator
 
     tune_allocator()

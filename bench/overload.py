@@ -1,0 +1,321 @@
+"""The overload phase of ``make bench`` (issue 15): a worker under more load than it can take.
+
+``python -m bench.overload --data ../shared/data`` runs it alone; ``bench/run.py`` calls
+:func:`run` and files the result under ``"overload"``. Against the real server
+(``python -m app serve``, 1 worker, default settings, a copy of the store), loopback only:
+
+1. **64 clients x 10 s** on the real OS1-64 scan, each a closed loop over its own keep-alive
+   connection: the next scan as soon as the last answer is in, or, after a 503, after the
+   ``Retry-After`` it names (a client that ignores it and re-sends at once makes the worker
+   spend its CPU receiving 2 MiB bodies only to discard them; ``--no-backoff`` measures that
+   too, as ``clients64_no_backoff``, without targets). A probe asks ``/healthz``
+   every 10 ms on its own connection. Recorded: statuses, latency of the 200s and of the 503s,
+   connection errors, Retry-After on every 503, /healthz latency, the peak resident memory of
+   the worker and of its pipeline processes (VmHWM each; their sum counts shared pages more
+   than once, so the proportional set size at the end is reported too).
+2. **Pathological scans**, one at a time with the /healthz probe running: 80,000 identical
+   points; an ascii PLY of 1,999,999 lines ``1 2 3 4``; 2M random points. Recorded: status,
+   time to answer, /healthz latency during it.
+
+The targets (issue 15) are checked into ``targets``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import psutil
+
+REPO = Path(__file__).resolve().parents[1]
+OS1 = "rellis3d/os1/000001.bin"
+OCTET = "application/octet-stream"
+MIB = 1 << 20
+
+#: (name, key path in the result, comparison, bound).
+TARGETS: tuple[tuple[str, str, str, float], ...] = (
+    ("64 clients: p99 of the 200 answers (ms)", "clients64.ok_latency_ms.p99", "<=", 250),
+    ("64 clients: slowest 503 (ms)", "clients64.rejected_latency_ms.max", "<=", 50),
+    ("64 clients: connection errors", "clients64.errors", "<=", 0),
+    ("64 clients: 503s without Retry-After", "clients64.rejected_without_retry_after", "<=", 0),
+    ("64 clients: /healthz p99 (ms)", "clients64.healthz_ms.p99", "<=", 50),
+    ("64 clients: peak RSS of the worker process (MiB)", "clients64.peak_rss_mib.worker",
+     "<=", 400),
+    ("80k identical points: answer (s)", "pathological.identical_80k.seconds", "<=", 2),
+    ("80k identical points: /healthz p99 (ms)", "pathological.identical_80k.healthz_ms.p99",
+     "<=", 50),
+    ("1,999,999-line ascii PLY: /healthz p99 (ms)", "pathological.ascii_ply_2m.healthz_ms.p99",
+     "<=", 50),
+    ("2M random points: /healthz p99 (ms)", "pathological.random_2m.healthz_ms.p99", "<=", 50),
+)
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, dtype=np.float64)
+    if a.size == 0:
+        return {}
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {"n": int(a.size), "p50": round(float(p50), 2), "p90": round(float(p90), 2),
+            "p99": round(float(p99), 2), "max": round(float(a.max()), 2)}
+
+
+class HealthProbe:
+    """GET /healthz every 10 ms on its own connection, in a thread."""
+
+    def __init__(self, url: str) -> None:
+        self.url, self.failures = url, 0
+        self.ms: list[float] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        with httpx.Client(base_url=self.url, timeout=30) as http:
+            while not self._stop.is_set():
+                t0 = time.perf_counter()
+                try:
+                    ok = http.get("/healthz").status_code == 200
+                except httpx.HTTPError:
+                    ok = False
+                self.ms.append((time.perf_counter() - t0) * 1e3)
+                self.failures += not ok
+                time.sleep(0.01)
+
+    def __enter__(self) -> HealthProbe:
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._t.join(30)
+
+
+def _tree_cpu(pid: int) -> float:
+    """CPU seconds of ``pid`` and its descendants (living ones)."""
+    total = 0.0
+    with contextlib.suppress(psutil.Error):
+        main = psutil.Process(pid)
+        for p in [main, *main.children(recursive=True)]:
+            with contextlib.suppress(psutil.Error):
+                t = p.cpu_times()
+                total += t.user + t.system
+    return total
+
+
+def _vmhwm_mib(pid: int) -> float:
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return 0.0
+
+
+def _pss_mib(pid: int) -> float:
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024.0
+    return 0.0
+
+
+def memory(server_pid: int) -> dict[str, Any]:
+    """Peak RSS of the worker and of each pipeline process (forkserver and slots), PSS now."""
+    main = psutil.Process(server_pid)
+    kids = [c.pid for c in main.children(recursive=True)]
+    return {
+        "worker": round(_vmhwm_mib(server_pid), 1),
+        "pipeline_processes": [round(_vmhwm_mib(p), 1) for p in kids],
+        "sum_of_peaks": round(_vmhwm_mib(server_pid) + sum(_vmhwm_mib(p) for p in kids), 1),
+        "pss_total_now": round(_pss_mib(server_pid) + sum(_pss_mib(p) for p in kids), 1),
+    }
+
+
+async def _clients(url: str, body: bytes, clients: int, duration_s: float,
+                   backoff: bool = True) -> dict[str, Any]:
+    ok_ms: list[float] = []
+    rej_ms: list[float] = []
+    other: dict[str, int] = {}
+    errors: list[str] = []
+    no_retry_after = 0
+    end = time.monotonic() + duration_s
+
+    async def client() -> None:
+        nonlocal no_retry_after
+        limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
+        async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as http:
+            while time.monotonic() < end:
+                t0 = time.perf_counter()
+                try:
+                    r = await http.post("/segment", content=body,
+                                        headers={"Content-Type": OCTET})
+                except httpx.HTTPError as exc:
+                    errors.append(repr(exc))
+                    continue
+                dt = (time.perf_counter() - t0) * 1e3
+                if r.status_code == 200:
+                    ok_ms.append(dt)
+                elif r.status_code == 503:
+                    rej_ms.append(dt)
+                    retry = r.headers.get("retry-after", "")
+                    no_retry_after += not retry.isdigit()
+                    if backoff and retry.isdigit():
+                        await asyncio.sleep(min(float(retry), max(0.0, end - time.monotonic())))
+                else:
+                    other[str(r.status_code)] = other.get(str(r.status_code), 0) + 1
+
+    await asyncio.gather(*(client() for _ in range(clients)))
+    return {"ok": len(ok_ms), "rejected": len(rej_ms), "other_statuses": other,
+            "errors": len(errors), "error_examples": errors[:3],
+            "rejected_without_retry_after": no_retry_after,
+            "ok_latency_ms": percentiles(ok_ms), "rejected_latency_ms": percentiles(rej_ms),
+            "ok_per_s": round(len(ok_ms) / duration_s, 1)}
+
+
+def _pathological_bodies() -> dict[str, tuple[bytes, str]]:
+    n = 1_999_999
+    ply = (b"ply\nformat ascii 1.0\nelement vertex %d\nproperty float x\nproperty float y\n"
+           b"property float z\nproperty float intensity\nend_header\n" % n + b"1 2 3 4\n" * n)
+    rng = np.random.default_rng(0)
+    rows = rng.uniform(-50, 50, (2_000_000, 4)).astype("<f4")
+    rows[:, 3] = rng.integers(0, 256, 2_000_000)
+    return {
+        "identical_80k": (np.tile(np.array([10, 0, 0, 100], "<f4"), (80_000, 1)).tobytes(),
+                          OCTET),
+        "ascii_ply_2m": (ply, "application/x-ply"),
+        "random_2m": (rows.tobytes(), OCTET),
+    }
+
+
+def _lookup(doc: dict[str, Any], path: str) -> Any:
+    cur: Any = doc
+    for key in path.split("."):
+        if not isinstance(cur, dict) or key not in cur:
+            return None
+        cur = cur[key]
+    return cur
+
+
+def check(doc: dict[str, Any]) -> list[dict[str, Any]]:
+    out = []
+    for name, path, op, bound in TARGETS:
+        value = _lookup(doc, path)
+        ok = value is not None and (value <= bound if op == "<=" else value >= bound)
+        out.append({"target": name, "key": path, "bound": bound, "op": op, "value": value,
+                    "pass": bool(ok)})
+    return out
+
+
+def run(data: Path, store: Path, work: Path, *, clients: int = 64,
+        duration_s: float = 10.0, no_backoff: bool = False) -> dict[str, Any]:
+    """Both parts against one fresh single-worker server; returns the result document."""
+    sys.path.insert(0, str(REPO))
+    from tests.e2e.server import start_server, stop_server
+
+    body = (data / OS1).read_bytes()
+    folder = Path(tempfile.mkdtemp(prefix="overload-", dir=work))
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+           "LIDARSEG_ORT_THREADS": "1", "LIDARSEG_RELOAD_INTERVAL_S": "1.0"}
+    server = start_server((store, True), folder, env=env)
+    doc: dict[str, Any] = {"clients": clients, "duration_s": duration_s}
+    try:
+        ready = httpx.get(server.url + "/readyz").json()
+        doc["pipeline"] = ready.get("pipeline")
+        with httpx.Client(base_url=server.url, timeout=60) as http:  # warm every slot
+            for _ in range(10):
+                http.post("/segment", content=body, headers={"Content-Type": OCTET})
+        cpu0, own0, srv0 = psutil.cpu_times(), _tree_cpu(os.getpid()), _tree_cpu(server.proc.pid)
+        with HealthProbe(server.url) as probe:
+            res = asyncio.run(_clients(server.url, body, clients, duration_s))
+        cpu1, own1, srv1 = psutil.cpu_times(), _tree_cpu(os.getpid()), _tree_cpu(server.proc.pid)
+        busy = sum(cpu1) - cpu1.idle - (sum(cpu0) - cpu0.idle)
+        # Where the machine's CPU went: the server (worker + pipeline), this benchmark's own
+        # clients (same machine), everything else (other jobs: the numbers are disturbed).
+        res["cpu_cores"] = {
+            "server": round((srv1 - srv0) / duration_s, 2),
+            "bench_clients": round((own1 - own0 - (srv1 - srv0)) / duration_s, 2),
+            "other_processes": round((busy - (own1 - own0)) / duration_s, 2),
+        }
+        res["healthz_ms"] = percentiles(probe.ms)
+        res["healthz_failures"] = probe.failures
+        res["peak_rss_mib"] = memory(server.proc.pid)
+        res["machine_busy_cores"] = round(busy / duration_s, 2)
+        doc["clients64" if clients == 64 else f"clients{clients}"] = res
+        print(f"overload {clients} clients x {duration_s:g} s: {res['ok']} answers "
+              f"(p99 {res['ok_latency_ms'].get('p99')} ms), {res['rejected']} 503s (max "
+              f"{res['rejected_latency_ms'].get('max')} ms), {res['errors']} errors; /healthz "
+              f"p99 {res['healthz_ms'].get('p99')} ms; peak RSS {res['peak_rss_mib']}",
+              flush=True)
+
+        if no_backoff:
+            with HealthProbe(server.url) as probe:
+                hammer = asyncio.run(_clients(server.url, body, clients, duration_s, False))
+            hammer["healthz_ms"] = percentiles(probe.ms)
+            doc[f"clients{clients}_no_backoff"] = hammer
+            print(f"overload without backoff: {hammer['ok']} answers (p99 "
+                  f"{hammer['ok_latency_ms'].get('p99')} ms), {hammer['rejected']} 503s, "
+                  f"{hammer['errors']} errors; /healthz p99 {hammer['healthz_ms'].get('p99')}",
+                  flush=True)
+
+        doc["pathological"] = {}
+        for name, (payload, media_type) in _pathological_bodies().items():
+            with HealthProbe(server.url) as probe:
+                t0 = time.perf_counter()
+                r = httpx.post(server.url + "/segment", content=payload,
+                               headers={"Content-Type": media_type}, timeout=300)
+                seconds = time.perf_counter() - t0
+                time.sleep(0.2)
+            entry = {"status": r.status_code, "seconds": round(seconds, 3),
+                     "answer": r.text[:160] if r.status_code != 200 else "labels",
+                     "healthz_ms": percentiles(probe.ms), "healthz_failures": probe.failures}
+            doc["pathological"][name] = entry
+            print(f"pathological {name}: {r.status_code} in {seconds:.2f} s; /healthz p99 "
+                  f"{entry['healthz_ms'].get('p99')} ms", flush=True)
+        doc["peak_rss_mib_after_pathological"] = memory(server.proc.pid)
+    finally:
+        stop_server(server)
+        shutil.rmtree(folder, ignore_errors=True)
+    doc["targets"] = check(doc)
+    return doc
+
+
+def table(doc: dict[str, Any]) -> str:
+    lines = ["overload targets (issue 15)"]
+    for t in doc["targets"]:
+        lines.append(f"  [{'PASS' if t['pass'] else 'FAIL'}] {t['target']}: {t['value']} "
+                     f"{t['op']} {t['bound']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="lidarseg overload benchmark")
+    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
+    ap.add_argument("--store", type=Path, default=REPO / "model_store")
+    ap.add_argument("--out", type=Path, default=REPO / "bench" / "overload.json")
+    ap.add_argument("--clients", type=int, default=64)
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--no-backoff", action="store_true",
+                    help="also run the clients without honouring Retry-After")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    with tempfile.TemporaryDirectory(prefix="lidarseg-overload-") as tmp:
+        doc = run(args.data, args.store, Path(tmp), clients=args.clients,
+                  duration_s=args.duration, no_backoff=args.no_backoff)
+    args.out.write_text(json.dumps(doc, indent=2) + "\n")
+    print(table(doc))
+    print(f"written {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
