@@ -215,9 +215,8 @@ def test_a_phase_disturbed_every_time_keeps_the_least_disturbed_attempt() -> Non
 
 
 def test_the_load_meter_sees_a_busy_loop_on_one_core() -> None:
-    """The issue's scenario: another process spinning on a core flags the phase (whatever
-    else runs on the machine, a spinning process adds close to one core), and a process the
-    meter is told is ours is not foreign."""
+    """The issue's scenario: another process spinning on a core flags the phase, and a
+    process the meter is told is ours is not foreign."""
     spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
         time.sleep(0.2)  # past the interpreter's start-up
@@ -233,8 +232,10 @@ def test_the_load_meter_sees_a_busy_loop_on_one_core() -> None:
     finally:
         spin.kill()
         spin.wait()
-    assert share > 0.4, share  # the spinner did run
-    assert theirs["disturbed"] and theirs["foreign_cores"] > 0.4, theirs
+    # The spinner is always runnable and this process sleeps: a core is busy with the spinner,
+    # or with other jobs when they take its place (on a loaded machine), foreign either way.
+    assert theirs["disturbed"] and theirs["foreign_cores"] > 0.5, theirs
+    # What the spinner got, however little, is exactly the difference between the two views.
     assert theirs["foreign_cores"] - ours["foreign_cores"] == pytest.approx(share, abs=0.15)
 
 
