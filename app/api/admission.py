@@ -160,7 +160,11 @@ class Admission:
                     else:
                         fut.cancel()  # release() skips cancelled waiters
             if not got:
-                raise self._refuse(self.expected_wait_s(), ticket.max_wait_s)
+                raise Overloaded(
+                    f"the server is at capacity: this scan waited {ticket.max_wait_s * 1e3:.0f} "
+                    "ms for the pipeline without getting it; retry later",
+                    retry_after_s=math.ceil(max(1.0, self.expected_wait_s())),
+                )
             ticket.slot = fut.result()
             return ticket.slot
         finally:
