@@ -349,8 +349,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise InvalidParameter("give one --labels for every --scan, in the same order")
     min_range = None if args.all_ranges else args.min_range
     svc = _service(args.store)
+    protocol = "semantickitti" if args.ontology == "semantickitti" else (
+        "all-labelled" if args.all_labelled else "paper")
     result = evaluate_files(
-        svc, args.sensor, list(zip(args.scan, args.labels, strict=True)), min_range_m=min_range
+        svc, args.sensor, list(zip(args.scan, args.labels, strict=True)), min_range_m=min_range,
+        protocol=protocol,
     )
     if args.json:
         print(json.dumps(result))
@@ -360,7 +363,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"{result['points']} points, min range {min_range}"
         )
         for name, iou in result["iou"].items():
-            print(f"  {name:8s} {iou:6.2f}")
+            print(f"  {name:10s} {iou if iou is not None else float('nan'):6.2f}")
         print(f"  {'mIoU':8s} {result['miou']:6.2f}")
     return 0
 
@@ -593,6 +596,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--labels", action="append", required=True)
     s.add_argument("--min-range", type=float, default=6.0)
     s.add_argument("--all-ranges", action="store_true")
+    s.add_argument("--all-labelled", action="store_true",
+                   help="score every labelled point: another class predicted as one of the "
+                   "five is a false positive of it")
+    s.add_argument("--ontology", choices=("rellis", "semantickitti"), default="rellis",
+                   help="the label files' ids (semantickitti: terrain/vegetation/person groups, "
+                   "every range)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--store", default=None)
     s.set_defaults(func=cmd_eval)

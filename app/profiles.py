@@ -22,7 +22,9 @@ from app.sensors.layout import BeamLayout
 PAPER_CLASSES: dict[str, int] = {"grass": 3, "tree": 4, "person": 17, "bush": 19, "puddle": 31}
 CLASS_NAMES: dict[int, str] = {v: k for k, v in PAPER_CLASSES.items()}
 
-IntensityUnits = Literal["ouster-raw-counts", "velodyne-8bit", "ouster-reflectivity-8bit"]
+IntensityUnits = Literal[
+    "ouster-raw-counts", "velodyne-8bit", "ouster-reflectivity-8bit", "kitti-remission"
+]
 
 
 class _Frozen(BaseModel):
@@ -188,6 +190,9 @@ class SensorProfile(_Frozen):
     #: Profile whose calibrated-intensity scale this one maps onto (Velodyne -> Ouster).
     reference_profile: str | None = None
     classifier: Literal["modes", "fused"] = "modes"
+    #: Fused classifier: a point whose top class probability is below this gets label 0
+    #: ("not confident"); chosen by the fit on the held-out protocols (report.json).
+    min_confidence: float = Field(0.0, ge=0.0, le=1.0)
     #: Returns from the vehicle itself, labelled 0 (None: no such region).
     ego_box: EgoBox | None = None
     #: The beam structure this profile's sensor has (routing compares scans with it; None:
@@ -234,7 +239,7 @@ class SensorProfile(_Frozen):
 
 
 def builtin_profiles() -> dict[str, SensorProfile]:
-    """The static parameters of the two supported sensors (fitted parts live in the store)."""
+    """The static parameters of the shipped sensors (fitted parts live in the store)."""
     ouster = SensorProfile(
         name="ouster-os1-64",
         sensor_model="Ouster OS1-64",
@@ -272,4 +277,22 @@ def builtin_profiles() -> dict[str, SensorProfile]:
         # sensor and the mount under it.
         ego_box=EgoBox(x=(-1.95, 0.5), y=(-0.75, 1.65), z=(-0.9, 0.6)),
     )
-    return {p.name: p for p in (ouster, velodyne)}
+    hdl64e = SensorProfile(
+        name="velodyne-hdl64e",
+        sensor_model="Velodyne HDL-64E (SemanticKITTI remission)",
+        # KITTI's remission: the HDL-64E's intensity byte as published by KITTI, a fraction
+        # 0..0.99 in steps of 0.01; converted to Ouster counts by a fitted Q(r) like the VLP-32C.
+        intensity_units="kitti-remission",
+        normalized_scales=(),
+        max_raw_intensity=1.0,
+        min_range_m=0.9,
+        max_range_m=120.0,
+        near_range_m=6.0,
+        grids=(),
+        normals=NormalParams(max_range_jump=0.25, radius_m=0.8, max_nn=16),
+        reference_profile="ouster-os1-64",
+        # KITTI's published scans hold no returns of the car itself (the nearest return of
+        # seq00 frames 0-2 is 1.30 m from the sensor): no box.
+        ego_box=None,
+    )
+    return {p.name: p for p in (ouster, velodyne, hdl64e)}

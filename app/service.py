@@ -103,9 +103,10 @@ class LidarSegService:
     def segment(
         self, scan: Scan, *, sensor: str | None, intensity_scale: float | None,
         ego_box: EgoBox | Literal["profile"] | None = "profile",
+        min_confidence: float | None = None, want_confidence: bool = False,
     ) -> tuple[SegmentResult, RoutingDecision]:
-        """Label ``scan`` with the named profile, or the one :func:`route` picks; ``ego_box``
-        as in :meth:`Segmenter.segment`."""
+        """Label ``scan`` with the named profile, or the one :func:`route` picks; ``ego_box``,
+        ``min_confidence`` and ``want_confidence`` as in :meth:`Segmenter.segment`."""
         if len(scan) > self.settings.max_points:
             raise PayloadTooLarge(
                 f"the scan has {len(scan)} points; the limit is {self.settings.max_points}"
@@ -128,7 +129,9 @@ class LidarSegService:
         if decision.grid is not None and scan.grid is None:
             scan = scan.with_grid(decision.grid)  # e.g. an ouster-sdk (beam-major) frame
         scan = mask_impossible_intensity(scan, intensity_limit(seg.profile, intensity_scale))
-        return seg.segment(scan, intensity_scale=intensity_scale, ego_box=ego_box), decision
+        return seg.segment(scan, intensity_scale=intensity_scale, ego_box=ego_box,
+                           min_confidence=min_confidence,
+                           want_confidence=want_confidence), decision
 
     # ------------------------------------------------------------- inspection
     def profiles_summary(self) -> list[dict[str, Any]]:

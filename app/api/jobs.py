@@ -23,8 +23,10 @@ from app.service import LidarSegService
 OCTET = "application/octet-stream"
 JSON = "application/json"
 NPY = "application/x-npy"
-#: The per-point ``Accept: application/x-npy`` record: RELLIS id, ρ̂ and α (NaN = not computed).
-FEATURES_DTYPE = np.dtype([("label", "<u4"), ("reflectivity", "<f4"), ("alpha", "<f4")])
+#: The per-point ``Accept: application/x-npy`` record: RELLIS id, ρ̂, α and the fused model's
+#: confidence (its top class probability) (NaN = not computed).
+FEATURES_DTYPE = np.dtype([("label", "<u4"), ("reflectivity", "<f4"), ("alpha", "<f4"),
+                           ("confidence", "<f4")])
 #: The same with ``xyz=true``: the decoded coordinates too (metres), e.g. for the viewer, which
 #: cannot parse PLY/PCD itself.
 FEATURES_XYZ_DTYPE = np.dtype([*FEATURES_DTYPE.descr, ("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
@@ -41,6 +43,8 @@ class SegmentJob:
     intensity_scale: float | None = None
     xyz: bool = False
     ego_box: EgoBox | Literal["profile"] | None = "profile"
+    #: Points below this confidence get 0 (None: the profile's ``min_confidence``).
+    min_confidence: float | None = None
     #: The request id, for the pipeline's own log lines.
     request_id: str = ""
 
@@ -61,7 +65,8 @@ class SegmentOutcome:
 
 
 def _features_npy(result: SegmentResult, xyz: np.ndarray | None = None) -> bytes:
-    """(N,) structured npy of label u4, reflectivity f4 (ρ̂), alpha f4 (rad); NaN = not computed.
+    """(N,) structured npy of label u4, reflectivity f4 (ρ̂), alpha f4 (rad), confidence f4;
+    NaN = not computed.
 
     With ``xyz`` ((N, 3) f32 metres, the decoded scan) also fields x, y, z.
     """
@@ -70,6 +75,7 @@ def _features_npy(result: SegmentResult, xyz: np.ndarray | None = None) -> bytes
     rec["label"] = result.labels
     rec["reflectivity"] = result.features.reflectivity
     rec["alpha"] = result.features.alpha
+    rec["confidence"] = np.nan if result.confidence is None else result.confidence
     if xyz is not None:
         rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     buf = io.BytesIO()
@@ -88,7 +94,9 @@ def run_job(service: LidarSegService, body: bytes, job: SegmentJob) -> SegmentOu
     )
     t1 = time.perf_counter()
     result, decision = service.segment(scan, sensor=job.sensor,
-                                       intensity_scale=job.intensity_scale, ego_box=job.ego_box)
+                                       intensity_scale=job.intensity_scale, ego_box=job.ego_box,
+                                       min_confidence=job.min_confidence,
+                                       want_confidence=job.response_type == NPY)
     if job.response_type == NPY:
         _ = result.features.reflectivity  # α and ρ̂ of the fused path are computed on demand
     t2 = time.perf_counter()

@@ -2,14 +2,27 @@
 
     python -m app.fitting.build_store --data ../shared/data --store model_store
 
-Ouster OS1-64: α network + mode table + fused model from RELLIS-3D ``os1/000001``, all
-spatial-fold validated; the profile selects the classifier that validates better.
-Velodyne VLP-32C: Q(r) from ``vlp32c/vel000104.bin`` paired with ``000001``, whose labels are
-transferred to the Velodyne scan through ``vel2os1.yaml``; α model and mode table are the
-Ouster version's; the fused model is fitted on the transferred labels (spatial folds of the
-Velodyne scan), because the Ouster fused model transfers poorly to the VLP-32C's unorganised,
-32-beam neighbourhoods (both are measured and recorded in the report). Each run publishes new
-versions (never edits old ones).
+Three labelled recordings, three sensors:
+
+* RELLIS-3D ``os1/000001`` (Ouster OS1-64, off-road, RELLIS-3D ids) -> ``ouster-os1-64``:
+  α network + mode table + fused model.
+* RELLIS-3D ``vlp32c/vel000104`` (Velodyne VLP-32C, the same scene; no labels of its own: the
+  Ouster labels transferred through ``vel2os1.yaml``) -> ``velodyne-vlp32c``: Q(r) from the
+  paired scans (paper §3.1), α model and mode table of the Ouster version, a fused model
+  fitted on the transferred labels.
+* SemanticKITTI ``seq00/00000{0,1,2}`` (Velodyne HDL-64E, urban, SemanticKITTI ids mapped by
+  :mod:`app.datasets.semantickitti`; three consecutive frames = one recording) ->
+  ``velodyne-hdl64e``: Q(r) fitted like the VLP-32C's but from the class maxima of grass and
+  tree on *different* scenes (KITTI terrain/vegetation against RELLIS grass/tree: there is no
+  paired scene), α model and mode table of the Ouster version, a fused model fitted on the
+  KITTI labels.
+
+Every fit is validated on held-out blocks of its own recording (``validation``). Then every
+fused model is run, as it ships, on the *other* recordings through their own profiles'
+physics (``held_out_recordings``: another recording and, here, always another sensor), and
+pooling another sensor's recording into a profile's training data is measured on the
+held-out blocks (``pooled_training``): pooled only where it helps there. Each run publishes
+new versions (never edits old ones).
 """
 
 from __future__ import annotations
@@ -18,17 +31,30 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from app.datasets import semantickitti
 from app.errors import BadInput, LidarSegError
 from app.fitting.fused_train import FusedConfig
-from app.fitting.profile_fit import fit_reference_version, refit_fused, refit_q, velodyne_scores
+from app.fitting.profile_fit import (
+    DEFAULT_FUSED,
+    FittedVersion,
+    LabelledScan,
+    fit_reference_version,
+    point_features,
+    prepare,
+    refit_fused,
+    refit_q,
+)
+from app.fitting.protocols import ProtocolScorers
+from app.fitting.qr import QFitter
 from app.fitting.transfer import load_rigid_transform, transfer_labels
 from app.formats import read_labels, read_scan, semantic_ids
-from app.pipeline.features import FeatureParams
+from app.pipeline.features import TRANSFERABLE_FEATURES, FeatureParams, PointFeatures
 from app.pipeline.segmenter import FUSED_FILE, PROFILE_FILE, REPORT_FILE, Segmenter
 from app.profiles import SensorProfile, builtin_profiles
 from app.scan import Scan
@@ -38,12 +64,31 @@ OS1_SCAN = "rellis3d/os1/000001.bin"
 OS1_LABELS = "rellis3d/os1/000001.label"
 VLP_SCAN = "rellis3d/vlp32c/vel000104.bin"
 VEL2OS1 = "rellis3d/vel2os1.yaml"
+KITTI_FRAMES = tuple(f"semantickitti/seq00/00000{i}" for i in range(3))
 TRANSFER_MAX_DISTANCE_M = 0.5
-#: The Velodyne fused model: windows of the scan's projection into 1024 azimuth bins x its
-#: beams. Measured on the transferred labels (spatial folds, paper protocol, smoothed):
-#: 1024 bins 49.5 mIoU, 512 bins 46.1, k-nearest-neighbour windows 50.6 but ~140 ms of
-#: KD-tree search per 37k-point scan against ~7 ms for the projection.
+#: The Velodyne fused models: windows of the scan's projection into 1024 azimuth bins x its
+#: beams (measured on the VLP-32C's transferred labels, earlier interleaved-sector protocol:
+#: 1024 bins 49.5 mIoU, 512 bins 46.1; k-nearest-neighbour windows 50.6 but ~140 ms of KD-tree
+#: search per 37k-point scan against ~7 ms for the projection).
 VELODYNE_FUSED = FusedConfig(params=FeatureParams(target_cols=1024))
+#: The HDL-64E's: the same windows on every transferable feature (see
+#: ``app.pipeline.features.TRANSFERABLE_FEATURES`` for the measurement).
+HDL64E_FUSED = FusedConfig(features=TRANSFERABLE_FEATURES,
+                           params=FeatureParams(target_cols=1024))
+#: Q(r) of the HDL-64E from unpaired scenes: the two classes both datasets have (RELLIS grass
+#: and tree, KITTI terrain and vegetation/trunk), 6-40 m (KITTI has few returns of either
+#: class beyond), degree 4.
+KITTI_Q = QFitter(degree=4, classes={"grass": 3, "tree": 4}, r_min=6.0, r_max=40.0)
+
+
+@dataclass
+class Recording:
+    """One labelled recording as a profile featurises it (for the cross-recording scores)."""
+
+    name: str
+    profile: str
+    data: list[LabelledScan]
+    features: list[list[PointFeatures]] = field(default_factory=list)
 
 
 def load_pairs(files: Sequence[tuple[str, str]]) -> list[tuple[Scan, np.ndarray]]:
@@ -69,71 +114,173 @@ def load_q_sets(
     return sets
 
 
+def score_model_on(
+    model_files: dict[str, bytes], target_files: dict[str, bytes], rec: Recording,
+) -> dict[str, Any]:
+    """Scores of the fused model of ``model_files`` (with its own ``min_confidence``) run on
+    every scan of ``rec`` through the profile of ``target_files`` (its Q(r), normals, range
+    limits): what a user of that sensor would get from the model as it ships."""
+    source = SensorProfile.model_validate_json(model_files[PROFILE_FILE])
+    files = dict(target_files)
+    files.pop("checksums.json", None)
+    files[FUSED_FILE] = model_files[FUSED_FILE]
+    profile = SensorProfile.model_validate_json(files[PROFILE_FILE])
+    files[PROFILE_FILE] = profile.model_copy(update={
+        "classifier": "fused", "min_confidence": source.min_confidence,
+    }).model_dump_json().encode()
+    seg = Segmenter.from_files(files)
+    scorer = ProtocolScorers(profile.near_range_m, rec.data[0].truth is not None)
+    for d in rec.data:
+        res = seg.segment(d.scan)
+        scorer.add(d.labels, res.labels, res.features.rng, truth=d.truth)
+    out = scorer.result()
+    for entry in out.values():
+        entry.pop("confusion", None)
+    return out
+
+
 def build(data: Path, store_root: Path, *, activate: bool = True) -> dict[str, Any]:
-    """Fit and publish both default profiles; returns what was published."""
-    for rel in (OS1_SCAN, OS1_LABELS, VLP_SCAN, VEL2OS1):
+    """Fit and publish the three default profiles; returns what was published."""
+    kitti_files = [(f"{f}.bin", f"{f}.label") for f in KITTI_FRAMES]
+    for rel in (OS1_SCAN, OS1_LABELS, VLP_SCAN, VEL2OS1, *(p for f in kitti_files for p in f)):
         if not (data / rel).exists():
             raise BadInput(f"missing {data / rel}: point --data at the shared data folder")
-    store = ModelStore(store_root)
     profiles = builtin_profiles()
-    ouster, velodyne = profiles["ouster-os1-64"], profiles["velodyne-vlp32c"]
+    ouster, velodyne, hdl = (profiles[n] for n in
+                             ("ouster-os1-64", "velodyne-vlp32c", "velodyne-hdl64e"))
 
+    # --- Ouster OS1-64: the reference profile, from its own recording.
     (os_scan, os_labels), = load_pairs([(str(data / OS1_SCAN), str(data / OS1_LABELS))])
-    fitted = fit_reference_version(ouster, [(os_scan, os_labels)], sources=[OS1_SCAN])
-    os_version = store.publish(ouster.name, fitted.files, activate=activate)
+    os_fit = fit_reference_version(ouster, [(os_scan, os_labels)], sources=[OS1_SCAN],
+                                   interleaved=True)
+    os_files = dict(os_fit.files)
 
+    # --- Velodyne VLP-32C: Q(r) on the paired scans, fused model on the transferred labels.
     vel_scan = read_scan(data / VLP_SCAN)
     rotation, translation = load_rigid_transform(data / VEL2OS1)
     vel_labels = transfer_labels(os_scan.xyz, semantic_ids(os_labels), vel_scan.xyz, rotation,
                                  translation, max_distance_m=TRANSFER_MAX_DISTANCE_M)
-    base = {PROFILE_FILE: velodyne.model_dump_json(indent=2).encode()}
     source = (f"{OS1_SCAN} + {VLP_SCAN} (labels transferred via {VEL2OS1}, "
               f"max {TRANSFER_MAX_DISTANCE_M} m)")
-    os_files = store.verify(ouster.name, os_version)
-    q_fit = refit_q(base, os_files, [(os_scan, os_labels, vel_scan, vel_labels)],
-                    sources=[source], take_reference_parts=True)
+    q_fit = refit_q({PROFILE_FILE: velodyne.model_dump_json(indent=2).encode()}, os_files,
+                    [(os_scan, os_labels, vel_scan, vel_labels)], sources=[source],
+                    take_reference_parts=True)
     vel_fit = refit_fused(q_fit.files, [(vel_scan, vel_labels)], sources=[source],
                           cfg=VELODYNE_FUSED)
-    report = dict(q_fit.report)
-    report["kind"] = str(q_fit.report["kind"]) + " + fused model fitted on the transferred labels"
-    report["transferred_labels"] = int((vel_labels != 0).sum())
-    report["q_validation"] = report.pop("validation")
-    for key in ("fused_model", "classifier_selection", "validation"):
-        report[key] = vel_fit.report[key]
-    report["alternatives"] = {
-        "ouster_fused_model_on_velodyne": _ouster_model_on_velodyne(
-            q_fit.files, os_files, vel_scan, vel_labels
-        ),
-        "decision": "the Velodyne version carries a fused model fitted on the transferred "
-        "labels: it validates far better than the Ouster model on the VLP-32C (different "
-        "beam pattern, KD-tree instead of range-image neighbourhoods); both scores come from "
-        "the same scene as the Ouster labels",
+    vel_fit.report = q_fit.report | {
+        k: vel_fit.report[k] for k in ("fused_model", "classifier_selection",
+                                       "min_confidence_selection", "validation")
     }
-    files = dict(vel_fit.files)
-    files[REPORT_FILE] = json.dumps(report, indent=2, default=float).encode()
-    vel_version = store.publish(velodyne.name, files, activate=activate)
-    return {
-        ouster.name: {"version": os_version, "classifier": fitted.summary["classifier"],
-                      "validation": fitted.report["validation"]},
-        velodyne.name: {"version": vel_version, "classifier": vel_fit.summary["classifier"],
-                        "validation": report["validation"]},
+    vel_fit.report["kind"] = (str(q_fit.report["kind"])
+                              + " + fused model fitted on the transferred labels")
+    vel_fit.report["transferred_labels"] = int((vel_labels != 0).sum())
+
+    # --- Velodyne HDL-64E: Q(r) from class maxima of unpaired scenes, fused on KITTI labels.
+    kitti = load_pairs([(str(data / s), str(data / lab)) for s, lab in kitti_files])
+    kitti_rellis = [(s, semantickitti.to_rellis(semantic_ids(lab))) for s, lab in kitti]
+    q_sets = [(os_scan, os_labels, s, lab) for s, lab in kitti_rellis]
+    kq_fit = refit_q({PROFILE_FILE: hdl.model_dump_json(indent=2).encode()}, os_files, q_sets,
+                     sources=[f"{OS1_SCAN} (grass, tree) + {s} (terrain, vegetation, trunk)"
+                              for s, _ in kitti_files],
+                     take_reference_parts=True, fitter=KITTI_Q, paired=False)
+    kitti_sources = [f"{s} (SemanticKITTI ids mapped to RELLIS-3D)" for s, _ in kitti_files]
+    hdl_fit = refit_fused(kq_fit.files, kitti, sources=kitti_sources, cfg=HDL64E_FUSED,
+                          ontology="semantickitti")
+    hdl_fit.report = kq_fit.report | {
+        k: hdl_fit.report[k] for k in ("fused_model", "classifier_selection",
+                                       "min_confidence_selection", "validation")
+    }
+    hdl_fit.report["kind"] = (str(kq_fit.report["kind"])
+                              + " + fused model fitted on the SemanticKITTI labels")
+    hdl_fit.report["ontology_map"] = {
+        f"{k} {semantickitti.NAMES[k]}": v for k, v in semantickitti.TO_RELLIS.items()
     }
 
+    # --- Across recordings and sensors: every model on every other labelled recording.
+    recordings = {
+        ouster.name: Recording("RELLIS-3D os1/000001 (Ouster OS1-64)", ouster.name,
+                               prepare(ouster, [(os_scan, os_labels)], [OS1_SCAN])),
+        velodyne.name: Recording("RELLIS-3D vlp32c/vel000104 (VLP-32C, transferred labels)",
+                                 velodyne.name,
+                                 prepare(velodyne, [(vel_scan, vel_labels)], [source],
+                                         q=Segmenter.from_files(vel_fit.files).q)),
+        hdl.name: Recording("SemanticKITTI seq00 frames 0-2 (HDL-64E)", hdl.name,
+                            prepare(hdl, kitti, kitti_sources,
+                                    q=Segmenter.from_files(hdl_fit.files).q,
+                                    ontology="semantickitti")),
+    }
+    fits = {ouster.name: os_fit, velodyne.name: vel_fit, hdl.name: hdl_fit}
+    _pooled(fits, recordings, {
+        ouster.name: Upload([(os_scan, os_labels)], [OS1_SCAN], "rellis", DEFAULT_FUSED),
+        hdl.name: Upload(list(kitti), kitti_sources, "semantickitti", HDL64E_FUSED),
+    })
+    for name, fit in fits.items():  # after pooling: the held-out recordings of what ships
+        fit.report["held_out_recordings"] = {
+            "computed_on": "held-out recordings: the model as it ships run on each other "
+            "labelled recording (another sensor) through that sensor's profile (its Q(r), "
+            "normals and range limits); no point of the target recording was seen by the fit",
+            **{rec.name: score_model_on(fit.files, fits[other].files, rec)
+               for other, rec in recordings.items() if other != name},
+        }
 
-def _ouster_model_on_velodyne(
-    vel_files: dict[str, bytes], os_files: dict[str, bytes], vel_scan: Scan,
-    vel_labels: np.ndarray,
-) -> dict[str, Any]:
-    """Scores of the Ouster version's fused model run on the (Q(r)-converted) Velodyne scan."""
-    if FUSED_FILE not in os_files:
-        return {"note": "the Ouster version has no fused model"}
-    files = dict(vel_files)
-    files.pop("checksums.json", None)
-    files[FUSED_FILE] = os_files[FUSED_FILE]
-    profile = SensorProfile.model_validate_json(files[PROFILE_FILE])
-    files[PROFILE_FILE] = profile.model_copy(update={"classifier": "fused"}).model_dump_json(
-    ).encode()
-    return velodyne_scores(Segmenter.from_files(files), [(vel_scan, vel_labels)])
+    store = ModelStore(store_root)
+    published: dict[str, Any] = {}
+    for name, fit in fits.items():
+        files = dict(fit.files)
+        files[REPORT_FILE] = json.dumps(fit.report, indent=2, default=float).encode()
+        version = store.publish(name, files, activate=activate)
+        published[name] = {
+            "version": version, "classifier": fit.report["classifier_selection"]["selected"],
+            "held_out_blocks": {k: fit.report["validation"]["fused_smoothed"][k]["miou"]
+                                for k in fit.report["validation"]["fused_smoothed"]},
+        }
+    return published
+
+
+@dataclass
+class Upload:
+    """What a profile's fused model was fitted on (to refit it with more data)."""
+
+    pairs: list[tuple[Scan, np.ndarray]]
+    sources: list[str]
+    ontology: str
+    cfg: FusedConfig
+
+
+def _pooled(
+    fits: dict[str, FittedVersion], recordings: dict[str, Recording], uploads: dict[str, Upload],
+) -> None:
+    """Measure, on each recording's held-out blocks, a fused model whose training data also
+    holds every labelled point of the other sensors' recordings, and record it in the report's
+    ``pooled_training``. The shipped models stay the unpooled ones unless pooling validates
+    better on the held-out paper protocol."""
+    for name, up in uploads.items():
+        fit = fits[name]
+        # The VLP-32C's labels are the Ouster scan's, transferred: never pooled with it.
+        others = [r for n, r in recordings.items() if n not in (name, "velodyne-vlp32c")]
+        extra = [(pf, d) for rec in others
+                 for pf, d in zip(point_features(rec.data, up.cfg), rec.data, strict=True)]
+        pooled = refit_fused(
+            {k: v for k, v in fit.files.items() if k != "checksums.json"}, up.pairs,
+            cfg=up.cfg, ontology=up.ontology, extra=extra, sources=up.sources,
+        )
+        own = fit.report["validation"]["fused_smoothed"]
+        more = pooled.report["validation"]["fused_smoothed"]
+        better = more["paper_protocol"]["miou"] > own["paper_protocol"]["miou"]
+        if better:
+            fits[name] = FittedVersion(pooled.files, fit.report | {
+                k: pooled.report[k] for k in ("fused_model", "classifier_selection",
+                                              "min_confidence_selection", "validation")
+            })
+        fits[name].report["pooled_training"] = {
+            "computed_on": pooled.report["validation"]["computed_on"],
+            "added": [rec.name for rec in others],
+            "fused_smoothed_miou": {k: {"own_recording_only": own[k]["miou"],
+                                        "with_other_recordings": more[k]["miou"]}
+                                    for k in own},
+            "shipped": "with the other recordings" if better else "own recording only",
+            "criterion": "the better held-out-block paper-protocol mIoU",
+        }
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -46,7 +46,8 @@ from app.pipeline.fused import (
     OTHER_ID,
     SmoothingParams,
 )
-from app.profiles import CLASS_NAMES, PAPER_CLASSES
+from app.profiles import PAPER_CLASSES
+from app.reports.ontology import class_name
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -59,8 +60,10 @@ class FusedConfig:
     hidden .. seed: network and training (see :class:`FusedMLPClassifier`).
     max_rows_per_class: at most this many training rows per class (seeded subsample; bounds
         the fit time and, with the class weights, evens out the classes).
-    other_class: also learn an "other" class (label 0 when predicted) from every labelled
-        point whose class is none of the five, so that e.g. concrete is not called grass.
+    classes: ``"labelled"`` learns every labelled class (RELLIS-3D ids) with at least
+        ``min_class_rows`` training rows, so that e.g. concrete is concrete and not grass;
+        ``"paper"`` only the five paper classes (every return is then forced into one).
+    min_class_rows: classes with fewer training rows are not learned (their rows dropped).
     features, params: the feature columns and their parameters. smoothing: applied after the
         model when serving.
     """
@@ -72,7 +75,8 @@ class FusedConfig:
     l2: float = 1e-4
     class_weight_power: float = 0.5
     max_rows_per_class: int = 12000
-    other_class: bool = False
+    classes: str = "labelled"
+    min_class_rows: int = 400
     features: tuple[str, ...] = DEFAULT_FEATURES
     params: FeatureParams = field(default_factory=FeatureParams)
     smoothing: SmoothingParams = field(default_factory=SmoothingParams)
@@ -82,6 +86,10 @@ class FusedConfig:
         check_feature_names(self.features)
         if self.max_rows_per_class < 10:
             raise InvalidParameter("max_rows_per_class must be at least 10")
+        if self.classes not in ("labelled", "paper"):
+            raise InvalidParameter(f"classes must be 'labelled' or 'paper', got {self.classes!r}")
+        if self.min_class_rows < 1:
+            raise InvalidParameter("min_class_rows must be at least 1")
 
     def estimator(self) -> FusedMLPClassifier:
         return FusedMLPClassifier(
@@ -104,9 +112,9 @@ class FusedMLPClassifier:
     ``batch_size`` and step ``learning_rate``, L2 penalty ``l2``, class weights
     ``(n / (K n_c)) ** class_weight_power`` (1: balanced, 0: none), ``seed``.
 
-    Learned attributes: ``classes_`` (K,) int64 label ids, ``mean_``/``scale_`` (F,) float64
-    standardisation, ``coefs_``/``intercepts_`` per layer (float32), ``n_features_in_``,
-    ``loss_curve_``.
+    Learned attributes: ``classes_`` (K,) int64 label ids, ``class_counts_`` (K,) int64
+    training rows per class, ``mean_``/``scale_`` (F,) float64 standardisation,
+    ``coefs_``/``intercepts_`` per layer (float32), ``n_features_in_``, ``loss_curve_``.
     """
 
     def __init__(
@@ -189,6 +197,7 @@ class FusedMLPClassifier:
             net.fit((x - mean) / scale, labels, sample_weight=weights)
         self._net = net
         self.classes_ = classes.astype(np.int64)
+        self.class_counts_ = counts.astype(np.int64)
         self.mean_ = mean
         self.scale_ = scale
         self.coefs_ = [np.asarray(c, dtype=np.float32) for c in net.coefs_]
@@ -303,8 +312,8 @@ def training_rows(
     Args:
         feats: the scan's features. labels: (N,) semantic ids. mask: (N,) bool, the points
             that may be used (a fold's training sectors).
-        cfg: ``other_class`` adds the points labelled with another class (not void, id 0) as
-            label OTHER_ID.
+        cfg: ``classes="labelled"`` takes every labelled point (id != 0), ``"paper"`` only the
+            points of the five classes.
     Returns:
         (X (R, F) float32, y (R,) int64 label ids).
     """
@@ -315,30 +324,40 @@ def training_rows(
         raise BadInput(f"labels and mask must have one entry per point ({n})")
     pts = feats.points
     lp = lab[pts].astype(np.int64)
-    ids = np.asarray(list(PAPER_CLASSES.values()), dtype=np.int64)
-    known = np.isin(lp, ids)
-    keep = m[pts] & (known | (cfg.other_class & (lp != 0)))
-    y = np.where(known, lp, OTHER_ID)[keep]
-    return feats.matrix[keep], y.astype(np.int64)
+    if cfg.classes == "paper":
+        known = np.isin(lp, np.asarray(list(PAPER_CLASSES.values()), dtype=np.int64))
+    else:
+        known = lp != OTHER_ID
+    keep = m[pts] & known
+    return feats.matrix[keep], lp[keep]
 
 
 def fit_fused(
     rows: Sequence[tuple[F32, npt.NDArray[np.int64]]], cfg: FusedConfig
 ) -> FusedMLPClassifier:
     """Fit the fused network on the training rows of several scans (see
-    :func:`training_rows`), at most ``cfg.max_rows_per_class`` rows per class."""
+    :func:`training_rows`): classes with fewer than ``cfg.min_class_rows`` rows are not
+    learned, the others get at most ``cfg.max_rows_per_class`` rows (seeded subsample)."""
     if not rows:
         raise InvalidParameter("no labelled scans to fit the fused model on")
     x = np.concatenate([r[0] for r in rows]).astype(np.float32, copy=False)
     y = np.concatenate([r[1] for r in rows])
     if y.size == 0:
         raise InvalidParameter(
-            "none of the uploaded points carries one of the classes "
-            f"{sorted(PAPER_CLASSES)}; upload labelled scans"
+            "none of the uploaded points carries a label (all are 0 / void); upload labelled "
+            "scans"
+        )
+    ids, counts = np.unique(y, return_counts=True)
+    learned = ids[counts >= cfg.min_class_rows]
+    if learned.size < 2:
+        have = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+        raise InvalidParameter(
+            f"the fused model needs at least 2 classes with {cfg.min_class_rows} or more "
+            f"labelled points; the uploads have {have}"
         )
     gen = np.random.default_rng(cfg.seed)
     keep = []
-    for c in np.unique(y):
+    for c in learned:
         idx = np.flatnonzero(y == c)
         if idx.size > cfg.max_rows_per_class:
             idx = np.sort(gen.choice(idx, cfg.max_rows_per_class, replace=False))
@@ -373,8 +392,7 @@ def fused_manifest(
             "sensor raw counts (Velodyne after Q(r)), lengths in metres",
         },
         "class_ids": class_ids,
-        "class_names": [CLASS_NAMES.get(c, "other" if c == OTHER_ID else str(c))
-                        for c in class_ids],
+        "class_names": [class_name(c) for c in class_ids],
         "smoothing": cfg.smoothing.to_dict(),
         "architecture": {
             "type": "mlp",

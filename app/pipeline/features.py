@@ -118,13 +118,28 @@ _GROUND = ("height_fine", "height_coarse", "below_top_fine", "below_top_coarse",
            "height_above_sensor_ground")
 _SHAPE = ("linearity", "planarity", "scattering")
 
-#: The default feature set of a fused model: the catalogue without the covariance shape
-#: features, ``win_range_std`` and ``win_normal_coherence`` (13 more window channels). Measured
-#: on the RELLIS scan (spatial folds, paper protocol, smoothed): the network validates at 70.9
-#: mIoU on these, 67.3 on the whole catalogue; an earlier ablation with gradient-boosted
-#: trees gave the shape features +0.1, ``win_range_std`` -1.0, the coherence +0.2.
+#: Features that place a point relative to the *sensor* rather than describe its surface:
+#: range and height above the ground under the sensor. A model that reads them learns where
+#: objects were in the scans it was fitted on, which does not carry over to a new scan
+#: (DESIGN §7: 70.9 -> 48.9 mIoU on an unseen RELLIS scan with them, 66.8 -> 54.3 without).
+POSITION_FEATURES: tuple[str, ...] = ("sqrt_range", "height_above_sensor_ground")
+
+#: The default feature set of a fused model: the catalogue without the position features, the
+#: covariance shape features, ``win_range_std`` and ``win_normal_coherence``. Chosen on the
+#: protocols that measure transfer (``make model-store``, 8 held-out 45° blocks with a 3° guard,
+#: every labelled class learned, smoothed, paper-protocol mIoU; our experiment driver with 5,000
+#: rows per class): RELLIS OS1 blocks 38.2 (with the position features 36.8; whole catalogue
+#: 37.1, catalogue without position 37.6); fitted on SemanticKITTI and run on the RELLIS scan
+#: 21.0 (4.8 with the position features); fitted on the RELLIS OS1 and run on the VLP-32C scan
+#: 23.1 (22.6).
 DEFAULT_FEATURES: tuple[str, ...] = tuple(
-    n for n in FEATURE_NAMES if n not in (*_SHAPE, "win_range_std", "win_normal_coherence")
+    n for n in FEATURE_NAMES
+    if n not in (*POSITION_FEATURES, *_SHAPE, "win_range_std", "win_normal_coherence")
+)
+#: The whole catalogue without the position features (the HDL-64E's set: on SemanticKITTI's
+#: held-out blocks vegetation 54.5 IoU, terrain 12.6, against 51.2 / 10.2 with the default set).
+TRANSFERABLE_FEATURES: tuple[str, ...] = tuple(
+    n for n in FEATURE_NAMES if n not in POSITION_FEATURES
 )
 
 

@@ -273,16 +273,23 @@ class FusedClassifier:
                                 stagger=self.stagger)
 
     def predict(
-        self, xyz: F32, physics: Physics, grid: Grid | None
-    ) -> tuple[Labels, dict[str, float]]:
-        """Labels of a whole scan.
+        self, xyz: F32, physics: Physics, grid: Grid | None, *,
+        min_confidence: float = 0.0, want_confidence: bool = False,
+    ) -> tuple[Labels, F32 | None, dict[str, float]]:
+        """Labels of a whole scan, and (when wanted) each point's confidence.
 
         Args:
             xyz: (N, 3) float32 metres. physics: the scan's ScanFeatures. grid: its layout
                 if organised.
+            min_confidence: points whose confidence is below this get label 0 (0: none).
+            want_confidence: return the confidences (computed anyway when
+                ``min_confidence`` > 0).
         Returns:
-            ((N,) uint32 labels, every valid point labelled; timing in ms of ``features``,
-            ``fused_model`` and ``smoothing``).
+            ((N,) uint32 labels, every valid point labelled unless below ``min_confidence``;
+            (N,) float32 confidence or None: the model's top class probability at the cell
+            the point takes its label from (:func:`point_confidence`), NaN for points
+            without a return; timing in ms of ``features``, ``fused_model``, ``smoothing``
+            and ``confidence``).
         """
         t0 = time.perf_counter()
         feats = self.features(xyz, physics, grid)
@@ -292,8 +299,37 @@ class FusedClassifier:
         t2 = time.perf_counter()
         labels = smooth_labels(logits, feats, self.class_ids, self.smoothing)
         t3 = time.perf_counter()
-        return labels, {
+        timing = {
             "features": (t1 - t0) * 1e3,
             "fused_model": (t2 - t1) * 1e3,
             "smoothing": (t3 - t2) * 1e3,
         }
+        confidence = None
+        if want_confidence or min_confidence > 0:
+            confidence = point_confidence(logits, feats)
+            if min_confidence > 0:
+                with np.errstate(invalid="ignore"):
+                    labels[confidence < np.float32(min_confidence)] = 0
+            timing["confidence"] = (time.perf_counter() - t3) * 1e3
+        return labels, confidence, timing
+
+
+def point_confidence(logits: F32, feats: PointFeatures) -> F32:
+    """(N,) float32 confidence of every point: the top softmax probability of the model at the
+    feature row the point takes its label from (its cell's, or for a secondary point across
+    a depth edge the neighbouring cell's, exactly as :meth:`PointFeatures.labels_from_rows`
+    routes labels); NaN for points without a row (no return).
+
+    Args:
+        logits: (M, K) float32 model logits, one row per row of ``feats.matrix``.
+        feats: the scan's features.
+    """
+    m = logits.shape[0]
+    top = np.empty(m + 1, dtype=np.float32)
+    top[0] = np.nan
+    if m:
+        top[1:] = softmax(logits).max(axis=1)
+    # Row numbers (1-based, 0 = none) travel the label routing, so a point's confidence comes
+    # from the very row its label came from.
+    src = feats.labels_from_rows(np.arange(1, m + 1, dtype=np.uint32))
+    return top[src]

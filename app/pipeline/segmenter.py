@@ -36,7 +36,8 @@ from app.pipeline.geometry import (
     prepare_points,
     take_rows,
 )
-from app.profiles import CLASS_NAMES, EgoBox, QModel, SensorProfile
+from app.profiles import EgoBox, QModel, SensorProfile
+from app.reports.ontology import class_name
 from app.scan import Grid, Scan
 
 F32 = npt.NDArray[np.float32]
@@ -115,11 +116,14 @@ class SegmentResult:
     features: ScanFeatures
     profile: str
     version: int | None
+    #: (N,) float32 per-point confidence of the fused classifier (its top class probability,
+    #: NaN without a return), when it was asked for; None otherwise or on the mode path.
+    confidence: F32 | None = None
 
     @property
     def counts(self) -> dict[str, int]:
         ids, n = np.unique(self.labels, return_counts=True)
-        return {CLASS_NAMES.get(int(i), "unlabelled" if i == 0 else str(int(i))): int(c)
+        return {"unlabelled" if i == 0 else class_name(int(i)): int(c)
                 for i, c in zip(ids, n, strict=True)}
 
 
@@ -298,6 +302,7 @@ class Segmenter:
         self, scan: Scan, *, intensity_scale: float | None = None,
         classifier: ClassifierKind | None = None,
         ego_box: EgoBox | Literal["profile"] | None = "profile",
+        min_confidence: float | None = None, want_confidence: bool = False,
     ) -> SegmentResult:
         """One label per input point (RELLIS ids; 0 where no label can be given).
 
@@ -306,8 +311,14 @@ class Segmenter:
         ``ego_box``: the region of the vehicle's own returns, labelled 0 (``"profile"``: the
         profile's; None: none). It masks the labels only: the features and every fitted
         model see the same scan either way.
+        ``min_confidence`` (fused path): points whose confidence (the model's top class
+        probability) is below it get 0 (None: the profile's ``min_confidence``);
+        ``want_confidence`` also returns the per-point confidences.
         """
         kind = self.classifier_kind if classifier is None else classifier
+        floor = self.profile.min_confidence if min_confidence is None else float(min_confidence)
+        if not (np.isfinite(floor) and 0.0 <= floor <= 1.0):
+            raise InvalidParameter(f"min_confidence must be in [0, 1], got {min_confidence}")
         if kind == "fused":
             if self.fused is None:
                 raise NotFitted(f"profile {self.profile.name} has no fitted fused classifier")
@@ -320,7 +331,10 @@ class Segmenter:
                               geometric_alpha=kind == "fused")
         if kind == "fused":
             assert self.fused is not None
-            labels, timing = self.fused.predict(scan.xyz, feats, feats.grid)
+            labels, confidence, timing = self.fused.predict(
+                scan.xyz, feats, feats.grid, min_confidence=floor,
+                want_confidence=want_confidence,
+            )
             feats.timing_ms.update(timing)
         else:
             assert self.classifier is not None
@@ -329,9 +343,11 @@ class Segmenter:
             idx = np.flatnonzero(feats.selected)
             labels[idx] = self.classifier.predict(feats.reflectivity[idx])
             feats.timing_ms["classify"] = (time.perf_counter() - t) * 1e3
+            confidence = None
         box = self.profile.ego_box if isinstance(ego_box, str) else ego_box
         if box is not None:
             t = time.perf_counter()
             labels[box.contains(scan.xyz, feats.rng)] = 0
             feats.timing_ms["ego"] = (time.perf_counter() - t) * 1e3
-        return SegmentResult(labels, feats, self.profile.name, self.version)
+        return SegmentResult(labels, feats, self.profile.name, self.version,
+                             confidence if want_confidence else None)

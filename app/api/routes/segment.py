@@ -119,6 +119,12 @@ async def segment(
                           "z_min,z_max in metres (sensor frame), or 'none'; omitted: the "
                           "profile's box"),
     ] = None,
+    min_confidence: Annotated[
+        float | None,
+        Query(ge=0, le=1, allow_inf_nan=False,
+              description="points whose confidence (the fused model's top class probability) "
+                          "is below this get label 0; omitted: the profile's own threshold"),
+    ] = None,
     x_deadline_ms: Annotated[
         str | None,
         Header(alias="X-Deadline-Ms",
@@ -168,6 +174,7 @@ async def segment(
         intensity_scale=intensity_scale,
         xyz=xyz,
         ego_box=box,
+        min_confidence=min_confidence,
         request_id=str(state.get("request_id", "")),
     )
     out = await pipeline.run(slot, body, job)
