@@ -105,6 +105,30 @@ def test_eval_json_on_the_simulated_scene(
     assert 0 <= result["miou"] <= 100
 
 
+def test_eval_all_labelled_scores_the_other_classes_too(
+    store: Path, scan_files: tuple[Path, Path], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    scan, labels = scan_files
+    truth = read_labels(labels)
+    # relabel the ground plane's returns concrete (23): none of the five
+    concrete = truth.copy()
+    concrete[truth == 3] = 23
+    path = tmp_path / "concrete.label"
+    write_labels(path, concrete)
+    common = ["eval", "--sensor", "ouster-os1-64", "--scan", str(scan), "--labels", str(path),
+              "--json", "--store", str(store)]
+    assert main(common) == 0
+    paper = json.loads(capsys.readouterr().out)
+    assert main([*common, "--all-labelled"]) == 0
+    every = json.loads(capsys.readouterr().out)
+    assert set(every) == set(paper) and set(every["iou"]) == set(paper["iou"])
+    # the concrete points are scored: every one the model calls grass is a false positive
+    assert every["points"] > paper["points"]
+    # no grass left in the truth: grass can only score 0 (predicted somewhere) or be undefined
+    assert paper["iou"]["grass"] in (None, 0.0) and every["iou"]["grass"] in (None, 0.0)
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -127,6 +151,16 @@ def test_eval_json_on_the_simulated_scene(
                 "{labels}",
             ],
             "one --labels for every --scan",
+        ),
+        (
+            ["eval", "--sensor", "ouster-os1-64", "--scan", "{scan}", "--labels", "{labels}",
+             "--ontology", "semantickitti"],
+            "not semantickitti ids",
+        ),
+        (
+            ["eval", "--sensor", "ouster-os1-64", "--scan", "{scan}", "--labels",
+             "{kitti_labels}"],
+            "not rellis-3d ids",
         ),
         (["segment", "{scan}", "--intensity-scale", "-3"], "intensity_scale"),
         (
@@ -158,7 +192,12 @@ def test_bad_input_exits_2_with_one_line(
     scan, labels = scan_files
     bad_labels = tmp_path / "short.label"
     bad_labels.write_bytes(b"\x00" * 12)
-    args = [a.format(scan=scan, labels=labels, bad_labels=bad_labels, tmp=tmp_path) for a in argv]
+    # SemanticKITTI ids (road 40, sidewalk 48, building 50) where RELLIS-3D ids are expected
+    kitti_labels = tmp_path / "kitti.label"
+    n = read_labels(labels).size
+    write_labels(kitti_labels, np.resize(np.array([40, 48, 50], dtype=np.uint32), n))
+    args = [a.format(scan=scan, labels=labels, bad_labels=bad_labels, tmp=tmp_path,
+                     kitti_labels=kitti_labels) for a in argv]
     if args[0] in ("segment", "eval"):
         args += ["--store", str(store)]
     assert main(args) == 2

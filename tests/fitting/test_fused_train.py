@@ -93,27 +93,40 @@ def scene_features() -> tuple[PointFeatures, np.ndarray]:
     return compute_features(sim.scan.xyz, phys, phys.grid, cfg.params, cfg.features), sim.labels
 
 
-def test_training_rows_and_the_other_class(
+def test_training_rows_of_every_labelled_class_or_the_five(
     scene_features: tuple[PointFeatures, np.ndarray],
 ) -> None:
     pf, labels = scene_features
     everything = np.ones(labels.size, dtype=bool)
-    x5, y5 = training_rows(pf, labels, everything, FusedConfig())
+    x5, y5 = training_rows(pf, labels, everything, FusedConfig(classes="paper"))
     assert set(np.unique(y5)) == set(PAPER_CLASSES.values())
     assert x5.shape == (y5.size, len(FusedConfig().features))
-    _, yo = training_rows(pf, labels, everything,
-                           FusedConfig(other_class=True))
+    _, ya = training_rows(pf, labels, everything, FusedConfig())  # default: every class
     n_concrete = int(np.sum(labels[pf.points] == 23))
     assert n_concrete > 50
-    assert np.sum(yo == OTHER_ID) == n_concrete
-    assert yo.size == y5.size + n_concrete
+    assert np.sum(ya == 23) == n_concrete  # concrete is learned as concrete, not "other"
+    assert OTHER_ID not in ya
+    assert ya.size == y5.size + n_concrete
     # a mask keeps only its points
     half = np.zeros(labels.size, dtype=bool)
     half[: labels.size // 2] = True
     _, yh = training_rows(pf, labels, half, FusedConfig())
-    assert 0 < yh.size < y5.size
+    assert 0 < yh.size < ya.size
     with pytest.raises(BadInput):
         training_rows(pf, labels[:10], everything, FusedConfig())
+
+
+def test_classes_with_too_few_rows_are_not_learned() -> None:
+    x, y = blobs(3000)
+    y = y.copy()
+    y[:30] = 23  # 30 rows of concrete: under min_class_rows
+    est = fit_fused([(x, y)], FusedConfig(hidden=(4,), epochs=2, min_class_rows=100,
+                                          features=("log_irr", "sqrt_range", "normal_z",
+                                                    "win_fill")))
+    assert 23 not in est.classes_
+    assert est.class_counts_.sum() == int(np.sum(y != 23))
+    with pytest.raises(InvalidParameter):
+        fit_fused([(x[:50], y[:50])], FusedConfig(min_class_rows=100))
 
 
 def test_fit_fused_caps_rows_per_class_and_writes_a_manifest() -> None:

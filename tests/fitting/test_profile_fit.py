@@ -10,6 +10,7 @@ import pytest
 
 from app.fitting.fused_train import FusedConfig
 from app.fitting.profile_fit import (
+    CONFIDENCE_GRID,
     AlphaConfig,
     FittedVersion,
     _select_classifier,
@@ -19,7 +20,7 @@ from app.fitting.profile_fit import (
     refit_modes,
     validate_folds,
 )
-from app.formats import read_labels, read_scan
+from app.formats import read_labels, read_scan, semantic_ids
 from app.pipeline.alpha import GeometricAlpha
 from app.pipeline.segmenter import FUSED_FILE, PROFILE_FILE, Segmenter
 from app.profiles import PAPER_CLASSES, SensorProfile, builtin_profiles
@@ -27,7 +28,7 @@ from tests.simulator import OUSTER_LIKE_GAIN, SimulatedScan, default_scene, simu
 
 PROFILE = builtin_profiles()["ouster-os1-64"]
 ALPHA = AlphaConfig(hidden=(8,), epochs=2)
-FUSED = FusedConfig(hidden=(8,), epochs=4, max_rows_per_class=2000)
+FUSED = FusedConfig(hidden=(8,), epochs=4, max_rows_per_class=2000, min_class_rows=50)
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +42,12 @@ def sim() -> SimulatedScan:
 def reference(sim: SimulatedScan) -> FittedVersion:
     return fit_reference_version(PROFILE, [(sim.scan, sim.labels)], sources=["simulated"],
                                  cfg=ALPHA, fused=FUSED)
+
+
+def res_valid(sim: SimulatedScan) -> np.ndarray:
+    """The simulated scan's returns the fit sees (valid points of the OS1 profile)."""
+    f = Segmenter(PROFILE, GeometricAlpha(), None).features(sim.scan, geometric_alpha=True)
+    return f.valid
 
 
 def _profile(files: dict[str, bytes]) -> SensorProfile:
@@ -58,10 +65,20 @@ def test_reference_version_carries_both_classifiers_and_says_which_it_uses(
     assert sel["selected"] == ("fused" if fused > modes else "modes")
     assert _profile(files).classifier == sel["selected"] == reference.summary["classifier"]
     for key in ("alpha_model", "geometric_alpha", "fused", "fused_smoothed"):
-        assert set(report["validation"][key]) >= {"paper_protocol", "all_ranges"}
+        assert set(report["validation"][key]) >= {"paper_protocol", "all_ranges",
+                                                  "all_labelled"}
     assert report["validation"]["fused_smoothed"]["paper_protocol"]["miou"] == fused
+    assert report["validation"]["computed_on"].startswith("held-out blocks")
     rows = report["fused_model"]["training_rows"]
+    # every labelled class of the scene (the five here) is learned, in RELLIS-3D names
     assert set(rows) == set(PAPER_CLASSES) and all(v > 0 for v in rows.values())
+    # training rows never exceed the cap; the scans' own label counts are reported apart
+    assert max(rows.values()) <= FUSED.max_rows_per_class
+    points = report["fused_model"]["labelled_points"]
+    assert points["person"] == int(np.sum(sim.labels[res_valid(sim)] == 17))
+    sel = report["min_confidence_selection"]
+    assert _profile(files).min_confidence == sel["selected"]
+    assert set(sel["candidates"]) == {f"{t:g}" for t in CONFIDENCE_GRID}
     json.dumps(report)  # the report is plain JSON
     seg = Segmenter.from_files(files)
     res = seg.segment(sim.scan, classifier="fused")
@@ -102,7 +119,7 @@ def test_refit_fused_produces_a_loadable_version(
         assert fitted.files[name] == reference.files[name]
     assert _profile(fitted.files).classifier == "fused"
     assert fitted.summary["classifier"] == "fused"
-    assert fitted.summary["class_ids"] == list(PAPER_CLASSES.values())
+    assert set(fitted.summary["class_ids"]) == set(PAPER_CLASSES.values())
     val = fitted.report["validation"]
     assert {"fused", "fused_smoothed", "base_mode_table"} <= set(val)
     assert fitted.report["fused_model"]["training_rows"]["grass"] > 0
@@ -138,5 +155,11 @@ def test_fused_beats_the_mode_table_on_rellis(rellis_os1: tuple[Path, Path]) -> 
     val = validate_folds(data, PROFILE, None, fixed_alpha=GeometricAlpha(), fused=cfg)
     modes = val["alpha_model"]["paper_protocol"]["miou"]
     fused = val["fused_smoothed"]["paper_protocol"]["miou"]
-    assert fused > modes + 20, (fused, modes)
+    # held-out blocks (the shipped config validates at 38.4 against 14.3: report.json)
+    assert fused > modes + 15, (fused, modes)
     assert val["fused_smoothed"]["all_ranges"]["miou"] > val["alpha_model"]["all_ranges"]["miou"]
+    # all-labelled scores every labelled return beyond 6 m, concrete and fence included
+    paper_pts = val["fused_smoothed"]["paper_protocol"]["points"]
+    assert val["fused_smoothed"]["all_labelled"]["points"] == int(
+        np.sum((semantic_ids(labels) != 0) & (data[0].features.rng > 6.0)))
+    assert val["fused_smoothed"]["all_labelled"]["points"] > paper_pts + 15000

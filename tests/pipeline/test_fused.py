@@ -23,7 +23,9 @@ from app.pipeline.fused import (
     FusedModel,
     SmoothingParams,
     best_class,
+    point_confidence,
     smooth_labels,
+    softmax,
 )
 from app.pipeline.segmenter import (
     ALPHA_FILE,
@@ -38,7 +40,7 @@ from tests.simulator import OUSTER_LIKE_GAIN, SimulatedScan, default_scene, simu
 
 PROFILE = builtin_profiles()["ouster-os1-64"]
 IDS = tuple(PAPER_CLASSES.values())
-TINY = FusedConfig(hidden=(8,), epochs=3, max_rows_per_class=3000)
+TINY = FusedConfig(hidden=(8,), epochs=3, max_rows_per_class=3000, min_class_rows=20)
 
 
 @pytest.fixture(scope="module")
@@ -153,12 +155,46 @@ def test_classifier_labels_every_valid_point(
     model: FusedMLPClassifier, sim: SimulatedScan, phys: ScanFeatures
 ) -> None:
     clf = FusedClassifier.from_model(FusedModel.from_bytes(onnx_bytes(model)))
-    labels, timing = clf.predict(sim.scan.xyz, phys, phys.grid)
+    labels, confidence, timing = clf.predict(sim.scan.xyz, phys, phys.grid)
+    assert confidence is None  # not asked for, not computed
     assert set(timing) == {"features", "fused_model", "smoothing"}
     assert np.all(np.isin(labels[phys.valid], IDS))
     assert np.all(labels[~phys.valid] == 0)
     near = phys.valid & (phys.rng <= 6.0)
     assert near.sum() > 1000 and np.all(labels[near] != 0)
+
+
+def test_confidence_is_the_top_probability_of_the_row_a_point_takes_its_label_from(
+    model: FusedMLPClassifier, sim: SimulatedScan, phys: ScanFeatures, feats: PointFeatures,
+) -> None:
+    logits = model.predict_logits(feats.matrix)
+    conf = point_confidence(logits, feats)
+    assert np.all(np.isnan(conf[~phys.valid]))
+    assert np.all((conf[phys.valid] >= 1.0 / len(IDS) - 1e-6) & (conf[phys.valid] <= 1.0))
+    # routed exactly like the labels: each point's confidence is its label's row's top
+    # probability, so the unsmoothed labels are the argmax of that same row
+    top = softmax(logits)
+    best = np.asarray(IDS, dtype=np.uint32)[np.argmax(top, axis=1)]
+    routed = feats.labels_from_rows(best)
+    unsmoothed = smooth_labels(logits, feats, IDS, SmoothingParams(0))
+    np.testing.assert_array_equal(routed, unsmoothed)
+    # secondary points (4 columns per cell at 2048 columns) carry their cell's confidence
+    assert np.unique(conf[phys.valid]).size < int(phys.valid.sum())
+
+
+def test_min_confidence_labels_the_unsure_points_zero(
+    model: FusedMLPClassifier, sim: SimulatedScan, phys: ScanFeatures,
+) -> None:
+    clf = FusedClassifier.from_model(FusedModel.from_bytes(onnx_bytes(model)))
+    base, conf, _ = clf.predict(sim.scan.xyz, phys, phys.grid, want_confidence=True)
+    assert conf is not None
+    thr = float(np.nanmedian(conf[phys.valid]))
+    cut, conf2, timing = clf.predict(sim.scan.xyz, phys, phys.grid, min_confidence=thr)
+    assert "confidence" in timing and conf2 is not None
+    unsure = phys.valid & (conf < thr)
+    assert unsure.sum() > 100
+    assert np.all(cut[unsure] == 0)
+    np.testing.assert_array_equal(cut[~unsure], base[~unsure])
 
 
 def _version_files(model: FusedMLPClassifier, classifier: str) -> dict[str, bytes]:
