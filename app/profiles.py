@@ -198,6 +198,11 @@ class SensorProfile(_Frozen):
     #: The beam structure this profile's sensor has (routing compares scans with it; None:
     #: a version written before profiles carried one, see app/sensors/known.py).
     layout: BeamLayout | None = None
+    #: Unorganised scans without a ``ring`` field are stored laser by laser (SemanticKITTI):
+    #: recover each point's ring from the point order (app/sensors/velodyne.py
+    #: ``rings_from_order``, checked against the layout's beam count) and use it for the
+    #: normals' and the fused features' range-image rows.
+    rings_from_order: bool = False
 
     @model_validator(mode="after")
     def _check_ranges(self) -> SensorProfile:
@@ -294,5 +299,7 @@ def builtin_profiles() -> dict[str, SensorProfile]:
         # KITTI's published scans hold no returns of the car itself (the nearest return of
         # seq00 frames 0-2 is 1.30 m from the sensor): no box.
         ego_box=None,
+        # KITTI stores each laser's returns in sequence (measured on seq00 frames 0-2).
+        rings_from_order=True,
     )
     return {p.name: p for p in (ouster, velodyne, hdl64e)}

@@ -20,11 +20,12 @@ Every feature is defined the same way on organised and unorganised scans; only t
   range fails the cell's depth gate: then that of the cell beside it whose range is closest
   (:meth:`ImageNeighbourhood.rows_to_points`).
 * unorganised scans (Velodyne), by default (``unorganised="projection"``): projected into a
-  range image whose rows are the sensor's beams, found from the elevation histogram
-  (:func:`beam_rows`), and whose columns are ``target_cols`` azimuth bins; then exactly the
-  organised windows (:class:`ProjectedNeighbourhood`). ``unorganised="knn"``: every valid
-  point is a cell, its window its ``knn`` nearest neighbours within ``radius_m`` (open3d
-  KD-tree) with the same depth gate (:class:`PointNeighbourhood`). Measured on the RELLIS
+  range image whose rows are the sensor's beams — its rings when the scan has them (a
+  ``ring`` field, or rings recovered from the point order), else found from the elevation
+  histogram (:func:`beam_rows`) — and whose columns are ``target_cols`` azimuth bins; then
+  exactly the organised windows (:class:`ProjectedNeighbourhood`). ``unorganised="knn"``:
+  every valid point is a cell, its window its ``knn`` nearest neighbours within ``radius_m``
+  (open3d KD-tree) with the same depth gate (:class:`PointNeighbourhood`). Measured on the RELLIS
   VLP-32C scan (37k points): projection ~7 ms, k-nearest neighbours ~140 ms (the search);
   see ``app.fitting.build_store`` for their validation scores.
 
@@ -79,7 +80,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import BadInput, InvalidParameter
-from app.pipeline.geometry import StaggerCache
+from app.pipeline.geometry import StaggerCache, ring_ranks
 from app.pipeline.kernels import features as kern
 from app.pipeline.scratch import Scratch, scratch
 from app.scan import Grid
@@ -559,7 +560,16 @@ def _beam_centres(elevation_deg: F32, min_gap_deg: float) -> F32 | None:
 
 class ProjectedNeighbourhood(ImageNeighbourhood):
     """Depth-gated windows of an unorganised spinning-LiDAR scan, projected into a range
-    image: rows are its beams (:func:`beam_rows`), columns ``target_cols`` azimuth bins.
+    image: rows are its beams, columns ``target_cols`` azimuth bins.
+
+    The beams are the scan's rings when it has them (``ring``: a driver's ``ring`` field, or
+    rings recovered from a laser-major point order,
+    :func:`app.sensors.velodyne.rings_from_order`), ranked by mean elevation; otherwise
+    the peaks of the elevation histogram (:func:`beam_rows`). The histogram cannot resolve
+    an HDL-64E: on SemanticKITTI seq00 its rings are 0.23-0.67° apart while a ring's
+    elevation varies by about 1° around the turn (median over rings of the spread of its
+    45° sector medians, returns beyond 4 m), so it finds 91-93 rows on frames 0-2 for the
+    64 lasers; the rings give the 64.
 
     Each cell's primary point is one of its points (the last in scan order); the others are
     secondary points, labelled like the secondary points of an organised scan. Windows, gates,
@@ -571,10 +581,14 @@ class ProjectedNeighbourhood(ImageNeighbourhood):
         params: window sizes, ``target_cols`` (azimuth bins) and the depth gate.
         phase: bins shifted by ``phase / PROJECTION_PHASES`` of a bin (training-data
             augmentation, like the column groupings of an organised scan; 0 serves).
+        ring: optional (N,) ring id per point (any integer values; only those of the points
+            with a return are read). None, or ids that are not small non-negative integers:
+            rows from the elevation histogram.
     """
 
     def __init__(
-        self, xyz: F32, rng: F32, valid: Bool, params: FeatureParams, phase: int = 0
+        self, xyz: F32, rng: F32, valid: Bool, params: FeatureParams, phase: int = 0,
+        ring: npt.ArrayLike | None = None,
     ) -> None:
         if not 0 <= phase < PROJECTION_PHASES:
             raise InvalidParameter(f"phase must be in [0, {PROJECTION_PHASES}), got {phase}")
@@ -590,10 +604,19 @@ class ProjectedNeighbourhood(ImageNeighbourhood):
             use, p, elev = use[:u], p[:, :u], elev[:u]
             # The transcendentals stay in numpy (contiguous float32 in and out, like the
             # reference's): elevation in degrees, azimuth in radians.
-            np.degrees(np.arcsin(elev, out=elev), out=elev)
-            c = _beam_centres(elev, 0.15) if u else None
-            h = 1 if c is None else int(c.size)
-            bounds = np.zeros(0, np.float32) if c is None else _beam_bounds(c)
+            ranked = _ring_rows(ring, n, use, elev) if ring is not None and u else None
+            if ranked is not None:
+                # The kernel places a point by searching its "elevation" among the row
+                # bounds: a beam index 0..B-1 (0 = lowest) as the elevation and bounds
+                # halfway between indices give row B-1-index, the kernel unchanged.
+                elev[:] = ranked[0]
+                h = ranked[1]
+                bounds = np.arange(h - 1, dtype=np.float32) + np.float32(0.5)
+            else:
+                np.degrees(np.arcsin(elev, out=elev), out=elev)
+                c = _beam_centres(elev, 0.15) if u else None
+                h = 1 if c is None else int(c.size)
+                bounds = np.zeros(0, np.float32) if c is None else _beam_bounds(c)
             az = np.arctan2(p[1], p[0], out=ws.get("az", (u,)))
             # phase p shifts the bins by p / PROJECTION_PHASES of a bin (training augmentation)
             shift = np.float32(np.pi + 2 * np.pi * phase / (PROJECTION_PHASES * wr))
@@ -608,6 +631,19 @@ class ProjectedNeighbourhood(ImageNeighbourhood):
         self.lay = lay  # type: ignore[assignment]
         self.n_points = n
         self._init_windows(params, r_ext, cells, rc)
+
+
+def _ring_rows(
+    ring: npt.ArrayLike, n: int, use: Index, sin_el: F32
+) -> tuple[Index, int] | None:
+    """((U,) intp beam index, 0 = lowest, of the points ``use`` (U,) intp; number of beams)
+    from ``ring`` (N,) ids ranked by the mean of ``sin_el`` (U,) float32 = z / R, or None
+    when ``ring`` has the wrong shape or its ids are not small non-negative integers
+    (:func:`app.pipeline.geometry.ring_ranks`)."""
+    r = np.asarray(ring)
+    if r.shape != (n,):
+        raise BadInput(f"ring must have one value per point ({n}), got shape {r.shape}")
+    return ring_ranks(r[use], sin_el)
 
 
 class PointNeighbourhood:
@@ -704,7 +740,7 @@ class PointNeighbourhood:
 def make_neighbourhood(
     xyz: F32, rng: F32, valid: Bool, grid: Grid | None, params: FeatureParams,
     stagger: StaggerCache | None = None, phase: int = 0,
-    shifts: npt.NDArray[np.int64] | None = None,
+    shifts: npt.NDArray[np.int64] | None = None, ring: npt.ArrayLike | None = None,
 ) -> Neighbourhood:
     """Image windows for an organised scan (``grid`` set); otherwise the windows of a
     projection into a range image (``params.unorganised == "projection"``) or KD-tree windows.
@@ -716,6 +752,8 @@ def make_neighbourhood(
         phase: column grouping of an image (see :class:`ImageNeighbourhood`).
         shifts: (H,) destagger shifts already checked for this scan (the normals'): used
             as they are (no second check, 0.3 ms per OS1-64 scan).
+        ring: (N,) ring id per point of an unorganised scan: the projection's rows (see
+            :class:`ProjectedNeighbourhood`); None: rows from the elevation histogram.
     """
     if grid is not None:
         if shifts is None or shifts.shape != (grid.rows,):
@@ -723,7 +761,7 @@ def make_neighbourhood(
             shifts = cache.get(grid, xyz, valid)
         return ImageNeighbourhood(grid, rng, valid, params, shifts, phase)
     if params.unorganised == "projection":
-        return ProjectedNeighbourhood(xyz, rng, valid, params, phase)
+        return ProjectedNeighbourhood(xyz, rng, valid, params, phase, ring)
     if phase:
         raise InvalidParameter("k-nearest-neighbour windows have a single phase (0)")
     return PointNeighbourhood(xyz, rng, valid, params)
@@ -781,6 +819,8 @@ class Physics(Protocol):
     normal_ok: Bool
     #: (H,) destagger shifts the normals used (organised scans), or None.
     shifts: npt.NDArray[np.int64] | None
+    # Also read when present (getattr, so older physics objects still serve): ``ring``, (N,)
+    # ring id per point of an unorganised scan (the projection's rows), or None.
 
 
 @functools.lru_cache(maxsize=8)
@@ -848,7 +888,8 @@ def compute_features(
         xyz: (N, 3) float32 metres, sensor frame (the scan's points).
         physics: the scan's :class:`~app.pipeline.segmenter.ScanFeatures` (intensity (N,) in
             reference counts, rng (N,) m, valid (N,) bool, normals and beams (N, 3) unit,
-            normal_ok (N,) bool).
+            normal_ok (N,) bool; ``ring`` (N,) ring ids or None, when it has one: the rows of
+            an unorganised scan's projection).
         grid: the range-image layout of an organised scan, else None.
         params: feature parameters. names: the catalogue features to compute, in column order.
         stagger: destagger shift cache shared between scans (organised scans).
@@ -879,7 +920,7 @@ def compute_features(
     with np.errstate(invalid="ignore"):
         valid = physics.valid & np.isfinite(physics.intensity)
     nbh = make_neighbourhood(x, physics.rng, valid, grid, params, stagger, phase,
-                             getattr(physics, "shifts", None))
+                             getattr(physics, "shifts", None), getattr(physics, "ring", None))
     rows, rid = nbh.row_maps()
     pts = nbh.cells[rows]
     m = rows.size

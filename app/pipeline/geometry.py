@@ -855,6 +855,13 @@ _PHASE_SECTORS = 64
 #: A projection in which more returns than this share a cell with another return of their
 #: beam does not describe the scan (e.g. several sweeps merged): the caller uses the KD-tree.
 _MAX_SHARED_FRACTION = 0.05
+#: The same bound for rings recovered from a laser-major point order
+#: (:func:`app.sensors.velodyne.rings_from_order`), which are one turn per laser by
+#: construction (a merged sweep has twice the wraps and is refused there). SemanticKITTI's
+#: HDL-64E returns are not evenly spaced in azimuth (steps of 0.17-0.19° with one in ~8 a
+#: half step of 0.08-0.09°), so 7.5 % of them share a 0.17° cell on seq00 frame 0, whatever
+#: the column count (2,000-2,250 columns: 6.4-9.1 %); they take the owner's normal (below).
+ORDER_MAX_SHARED_FRACTION = 0.15
 
 
 @dataclass(frozen=True)
@@ -938,12 +945,20 @@ def _elevation_rings(
     return beam_of_bin[q], n_rings
 
 
-def _ring_ids(
+def ring_ranks(
     ring: np.ndarray, s: npt.NDArray[np.float32]
 ) -> tuple[npt.NDArray[np.intp], int] | None:
-    """Beam index per return (0 = lowest) from a sensor's own ``ring`` field: ids are ranked
-    by their mean elevation (drivers number them differently). None for ids that are not
-    small non-negative integers."""
+    """Beam index per return (0 = lowest) from a sensor's own ``ring`` field (or rings
+    recovered from the point order, :func:`app.sensors.velodyne.rings_from_order`): ids are
+    ranked by their mean elevation (drivers number them differently).
+
+    Args:
+        ring: (M,) ring id of each return (any numeric dtype). s: (M,) float32
+            sin(elevation) = z / R of the same returns.
+    Returns:
+        ((M,) intp beam index, number of beams B), or None for ids that are not small
+        non-negative integers or name fewer than 4 / more than 512 beams.
+    """
     r = np.asarray(ring)
     if r.size == 0 or not np.all(np.isfinite(r)) or r.min() < 0 or r.max() >= 4 * _RING_MAX_ROWS:
         return None
@@ -982,7 +997,8 @@ def _column_count(frac: npt.NDArray[np.float64], beam: npt.NDArray[np.intp]) -> 
 
 
 def ring_projection(
-    xyz: F32, rng: F32, valid: Bool, ring: npt.ArrayLike | None = None
+    xyz: F32, rng: F32, valid: Bool, ring: npt.ArrayLike | None = None,
+    max_shared: float = _MAX_SHARED_FRACTION,
 ) -> RingProjection | None:
     """Project an unorganised spinning multi-beam scan (Velodyne) into its range image.
 
@@ -1005,10 +1021,12 @@ def ring_projection(
         xyz: (N, 3) float32 metres, sensor frame. rng: (N,) float32 metres.
         valid: (N,) bool, usable returns (only these are placed).
         ring: optional (N,) integer beam id per point (e.g. a Velodyne driver's ``ring``).
+        max_shared: largest share of the returns that may share a cell (0.05;
+            :data:`ORDER_MAX_SHARED_FRACTION` for rings recovered from the point order).
     Returns:
         The projection, or None when the scan is not one spinning multi-beam sweep (too few
-        or too many beams, no regular azimuth step, or more than 5 % of the returns sharing
-        a cell).
+        or too many beams, no regular azimuth step, or more than ``max_shared`` of the
+        returns sharing a cell).
     """
     _check_points(xyz)
     _check_same_length(xyz.shape[0], rng=rng, valid=valid)
@@ -1026,7 +1044,7 @@ def ring_projection(
         ring_arr = np.asarray(ring)
         if ring_arr.shape != (xyz.shape[0],):
             raise BadInput(f"ring must have one value per point, got shape {ring_arr.shape}")
-        found = _ring_ids(ring_arr[idx], s)
+        found = ring_ranks(ring_arr[idx], s)
     if found is None:  # no ring field, or one that is not small integer beam ids
         found = _elevation_rings(s)
     if found is None:
@@ -1052,7 +1070,7 @@ def ring_projection(
     owner = np.full(n_rows * cols, idx.size, dtype=np.intp)
     np.minimum.at(owner, cells, rank)
     shared = owner[cells] != rank
-    if np.count_nonzero(shared) > _MAX_SHARED_FRACTION * idx.size:
+    if np.count_nonzero(shared) > max_shared * idx.size:
         return None
     mean_s = np.bincount(beam, weights=s, minlength=n_rows) / counts
     keep = ~shared
@@ -1109,7 +1127,7 @@ def _firing_phase(
 def projected_normals(
     xyz: F32, rng: F32, valid: Bool, max_range_jump: float,
     method: OrganisedMethod = DEFAULT_METHOD, ring: npt.ArrayLike | None = None,
-    projection: RingProjection | None = None,
+    projection: RingProjection | None = None, max_shared: float = _MAX_SHARED_FRACTION,
 ) -> tuple[F32, Bool] | None:
     """Normals of an unorganised spinning-LiDAR scan from its range image (see
     :func:`ring_projection`), by the organised estimator (``method``) on that image, with
@@ -1123,6 +1141,7 @@ def projected_normals(
         xyz: (N, 3) float32 metres. rng: (N,) float32 metres. valid: (N,) bool.
         max_range_jump: depth gate in (0, 1] (see :func:`organised_normals`).
         ring: optional (N,) beam ids. projection: a projection already computed for this scan.
+        max_shared: see :func:`ring_projection`.
     Returns:
         ((N, 3) float32 unit normals oriented towards the sensor, zeros where not ok, (N,)
         bool ok) in the scan's order, or None when the scan has no ring structure (use
@@ -1132,7 +1151,8 @@ def projected_normals(
         raise InvalidParameter(f"max_range_jump must be in (0, 1], got {max_range_jump}")
     if method not in ("smooth", "pca", "cross"):
         raise InvalidParameter(f"method must be 'smooth', 'pca' or 'cross', got {method!r}")
-    proj = projection if projection is not None else ring_projection(xyz, rng, valid, ring)
+    proj = (projection if projection is not None
+            else ring_projection(xyz, rng, valid, ring, max_shared))
     if proj is None:
         return None
     n_pts = xyz.shape[0]
@@ -1314,7 +1334,8 @@ def unorganised_normals(
 
 def estimate_normals(
     scan: Scan, rng: F32, valid: Bool, params: NormalParams,
-    shifts: npt.NDArray[np.int64] | None = None,
+    shifts: npt.NDArray[np.int64] | None = None, ring: npt.ArrayLike | None = None,
+    max_shared: float = _MAX_SHARED_FRACTION,
 ) -> tuple[F32, Bool]:
     """Normals of a scan in its own point order.
 
@@ -1341,6 +1362,12 @@ def estimate_normals(
         valid: (N,) bool, usable returns. params: the profile's normal parameters.
         shifts: (H,) destagger shifts of an organised scan (e.g. from a :class:`StaggerCache`:
             0.3 ms to check cached ones against 0.77 ms to measure); None measures them.
+        ring: (N,) beam id per point of an unorganised scan (e.g. recovered from a
+            laser-major point order, :func:`app.sensors.velodyne.rings_from_order`); None:
+            the scan's own ``ring`` field, if any.
+        max_shared: largest share of returns sharing a projected cell (see
+            :func:`ring_projection`; :data:`ORDER_MAX_SHARED_FRACTION` with rings from the
+            point order).
     Returns:
         normals: (N, 3) float32 unit, oriented towards the sensor; zeros where not ok.
         ok: (N,) bool.
@@ -1350,7 +1377,8 @@ def estimate_normals(
             scan.xyz, rng, valid, scan.grid, params.max_range_jump, True, DEFAULT_METHOD, shifts
         )
     projected = projected_normals(
-        scan.xyz, rng, valid, params.max_range_jump, ring=scan.extra.get("ring")
+        scan.xyz, rng, valid, params.max_range_jump,
+        ring=scan.extra.get("ring") if ring is None else ring, max_shared=max_shared,
     )
     if projected is not None:
         return projected

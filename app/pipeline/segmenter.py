@@ -30,6 +30,7 @@ from app.pipeline.calibration import calibrated_intensity
 from app.pipeline.classify import ModeClassifier, ModeTable
 from app.pipeline.fused import FusedClassifier, FusedModel
 from app.pipeline.geometry import (
+    ORDER_MAX_SHARED_FRACTION,
     StaggerCache,
     estimate_normals,
     grid_is_plausible,
@@ -39,6 +40,8 @@ from app.pipeline.geometry import (
 from app.profiles import EgoBox, QModel, SensorProfile
 from app.reports.ontology import class_name
 from app.scan import Grid, Scan
+from app.sensors.known import layout_of
+from app.sensors.velodyne import rings_from_order
 
 F32 = npt.NDArray[np.float32]
 
@@ -72,6 +75,9 @@ class ScanFeatures:
         scan saved when the response carries labels only); the model's α is computed at once.
     grid: the range-image layout the normals used (None: unorganised).
     alpha_source: ``"model"`` or ``"geometric"``.
+    ring: (N,) ring id per point of an unorganised scan of a ``rings_from_order`` profile
+        (the scan's own ``ring`` field, else rings recovered from its point order), used by
+        the normals and the fused features' projection rows; None otherwise.
     """
 
     intensity: F32
@@ -88,6 +94,7 @@ class ScanFeatures:
     alpha_source: str = "model"
     #: (H,) int64 destagger shifts of an organised scan's normals (reused by the features).
     shifts: npt.NDArray[np.int64] | None = None
+    ring: npt.NDArray[np.generic] | None = None
     #: Computes (alpha, reflectivity) when they were not computed up front.
     calibrate: Callable[[ScanFeatures], tuple[F32, F32]] | None = field(default=None, repr=False)
     _calibrated: tuple[F32, F32] | None = field(default=None, repr=False)
@@ -171,6 +178,9 @@ class Segmenter:
         # One destagger cache per sensor profile, shared by the normals and the fused features.
         self.stagger = fused.stagger if fused is not None else StaggerCache()
         self.alpha_max_rad = float(np.deg2rad(profile.alpha_max_deg))
+        layout = layout_of(profile.name, profile.layout)
+        #: Lasers a laser-major point order must show (None: the profile recovers no rings).
+        self.order_beams = layout.beams if profile.rings_from_order and layout else None
 
     @classmethod
     def from_files(
@@ -247,7 +257,18 @@ class Segmenter:
 
         # Invalid points' coordinates (NaN, 1e30, ...) are never read by the estimators.
         shifts = None if scan.grid is None else self.stagger.get(scan.grid, scan.xyz, valid)
-        normals, normal_ok = estimate_normals(scan, rng, valid, p.normals, shifts)
+        ring, from_order = self._rings(scan)
+        if from_order:
+            clock.lap("rings")
+        if ring is None:
+            normals, normal_ok = estimate_normals(scan, rng, valid, p.normals, shifts)
+        else:
+            normals, normal_ok = estimate_normals(
+                scan, rng, valid, p.normals, shifts, ring=ring,
+                # Rings from the order are one turn per laser: cells shared within a ring
+                # are the sensor's uneven azimuth steps, not merged sweeps (see geometry).
+                **({"max_shared": ORDER_MAX_SHARED_FRACTION} if from_order else {}),
+            )
         clock.lap("normals")
 
         selected = valid & normal_ok & (rng > p.near_range_m)
@@ -265,11 +286,25 @@ class Segmenter:
             grid=scan.grid,
             alpha_source="geometric" if geometric_alpha else "model",
             shifts=shifts,
+            ring=ring,
             calibrate=self._calibrate,
         )
         if not geometric_alpha:
             _ = feats.reflectivity  # computed and timed now: the mode classifier needs ρ̂
         return feats
+
+    def _rings(self, scan: Scan) -> tuple[npt.NDArray[np.generic] | None, bool]:
+        """((N,) ring ids or None, whether they were recovered from the point order) of an
+        unorganised scan of a ``rings_from_order`` profile: its own ``ring`` field, else
+        :func:`~app.sensors.velodyne.rings_from_order` (None when the order is not laser by
+        laser: the normals and features then find the beams as for any other scan)."""
+        if self.order_beams is None or scan.grid is not None:
+            return None, False
+        own = scan.extra.get("ring")
+        if own is not None:
+            return np.asarray(own), False
+        ring = rings_from_order(scan.xyz, self.order_beams)
+        return ring, ring is not None
 
     def _calibrate(self, f: ScanFeatures) -> tuple[F32, F32]:
         """(α, ρ̂) (N,) float32 of the selected points of ``f``, NaN elsewhere; times the

@@ -142,3 +142,158 @@ def ring_elevations(
     ends = np.r_[starts[1:], rs.size]
     med = np.array([np.median(es[a:b]) for a, b in zip(starts, ends, strict=True)])
     return np.sort(med)[::-1]
+
+
+# ---------------------------------------------------------------------------- rings from order
+#: Fewest returns a recovered ring must hold (a ring with fewer is no evidence of a laser).
+ORDER_MIN_RING_POINTS = 16
+#: Points either side of a provisional ring boundary searched for the laser change.
+_ORDER_WINDOW = 64
+#: Largest share of consecutive returns of one ring whose elevations differ by more than half
+#: the smallest gap between adjacent rings (measured on SemanticKITTI seq00 frames 0-2: 1.2 %).
+_ORDER_MAX_ROUGH_SHARE = 0.05
+
+
+def rings_from_order(
+    xyz: npt.NDArray[np.float32], beams: int
+) -> npt.NDArray[np.int16] | None:
+    """Ring (laser) id of every point of an unorganised scan stored laser by laser, else None.
+
+    Some datasets store a spinning sensor's sweep *laser-major*: all the returns of one laser
+    in azimuth order, then the next laser's. SemanticKITTI / KITTI do (measured on seq00
+    frames 0-2): every laser's returns start in the forward direction (azimuth ≈ 0°), run once
+    around, and the next laser, 0.2-0.6° lower, starts where the previous one stopped. The
+    azimuth therefore wraps (+180° -> -180°) once *inside* every laser, behind the sensor,
+    and the laser changes at the *cut* (≈ 0°), where the azimuth runs on smoothly but the
+    elevation drops by a ring gap between two consecutive returns. So:
+
+    1. Azimuth in turns, unwrapped along the point order (a step of more than half a turn
+       is a wrap; a backward one, a single out-of-order return near ±180°, undoes one);
+       a sensor turning the other way is mirrored first.
+    2. Ring of a return = whole turns since the cut, ``floor(θ - cut)``. Provisional cut:
+       the first return's azimuth. Refined cut: around each provisional boundary (±64
+       returns) the laser change is the largest elevation drop between consecutive
+       returns; the cut is the median azimuth halfway across those drops (never after the
+       first return). The refined cut is used when it is earlier and its rings pass the
+       checks below, else the provisional one (the first laser may have no return right at
+       the cut, e.g. sky).
+    3. Accepted only if the order really is laser by laser: exactly ``beams`` rings, each
+       with at least 16 returns, every laser once (the ring never goes back or skips one);
+       the rings' mean elevations strictly monotone in storage order (top-down or
+       bottom-up); and within every ring consecutive returns nearly share an elevation (at
+       most 5 % of them differ by more than half the smallest gap between adjacent rings).
+       A firing-order scan (VLP-32C, HDL-32E as the ROS driver sends it: each firing's
+       lasers together) has about one wrap in all, a shuffled one a wrap every few points.
+
+    The rings are numbered by elevation, 0 = lowest beam, as the ROS velodyne driver numbers
+    its ``ring`` field, so they can stand in for it (``Scan.extra["ring"]``). Pure numpy,
+    O(N): elementwise passes, one cumulative sum, bincounts, no sort (about 3 ms for a
+    124k-point KITTI scan on one core).
+
+    Args:
+        xyz: (N, 3) float32 metres, sensor frame, in the scan's stored order. Points without
+            a return (non-finite, or at the origin) are skipped: they are no part of any
+            laser's sequence.
+        beams: the sensor's laser count (the profile's layout), e.g. 64 for an HDL-64E.
+    Returns:
+        (N,) int16 ring ids in [0, beams), -1 for skipped points; None when the point order
+        is not laser by laser (or ``beams`` is not in 1..1024).
+    """
+    x = np.asarray(xyz, dtype=np.float32)
+    if x.ndim != 2 or x.shape[1] != 3 or not 1 <= beams <= 1024:
+        return None
+    n = x.shape[0]
+    r2 = np.einsum("ij,ij->i", x, x)
+    with np.errstate(invalid="ignore"):
+        use = np.isfinite(r2) & (r2 > 0)
+    every = bool(use.all())
+    idx = None if every else np.flatnonzero(use)
+    m = n if idx is None else idx.size
+    if m < max(2, beams * ORDER_MIN_RING_POINTS):
+        return None
+    p = x if idx is None else x[idx]
+    # float32 atan2 (vectorised): 1e-7 rad is far below the 0.08-0.18° between returns.
+    az = np.arctan2(p[:, 1], p[:, 0]).astype(np.float64)
+    az *= 1.0 / (2.0 * np.pi)  # turns in [-0.5, 0.5]
+    step = np.diff(az)
+    fwd, back = step < -0.5, step > 0.5
+    net = int(np.count_nonzero(fwd)) - int(np.count_nonzero(back))
+    if net < 0:  # the azimuth falls along the order (the sensor turns the other way): mirror
+        az, step, net = -az, -step, -net
+        fwd, back = back, fwd
+    if not beams - 1 <= net <= beams:  # one wrap per laser (one fewer when cut at ±180°)
+        return None
+    theta = az
+    theta[1:] += np.cumsum(fwd.astype(np.int64) - back)
+    # sin(elevation): monotone in elevation, all the checks need (no arcsin).
+    s = p[:, 2] / np.sqrt(r2 if idx is None else r2[idx])
+
+    first_cut = float(theta[0])
+    provisional = np.floor(theta - first_cut).astype(np.int64)
+    refined = _refined_cut(theta, s, provisional)
+    rings = None
+    # The first return belongs to the first laser: the cut is never after it.
+    if refined is not None and refined < first_cut:
+        rings = _order_rings(theta, s, refined, beams)
+    if rings is None:
+        rings = _order_rings(theta, s, first_cut, beams, provisional)
+    if rings is None:
+        return None
+    if idx is None:
+        return rings
+    out = np.full(n, -1, dtype=np.int16)
+    out[idx] = rings
+    return out
+
+
+def _order_rings(
+    theta: npt.NDArray[np.float64], s: npt.NDArray[np.float32], cut: float, beams: int,
+    ring: npt.NDArray[np.int64] | None = None,
+) -> npt.NDArray[np.int16] | None:
+    """(M,) int16 rings (0 = lowest beam) of returns at unwrapped azimuths ``theta`` (M,)
+    float64 turns with sin(elevation) ``s`` (M,) float32 for a cut at ``cut`` turns
+    (``ring``: ``floor(theta - cut)`` when already computed), or None when they fail the
+    checks of :func:`rings_from_order` (step 3)."""
+    if ring is None:
+        ring = np.floor(theta - cut).astype(np.int64)
+    ring = ring - ring[0]
+    jumps = np.diff(ring)
+    if int(ring[-1]) + 1 != beams or jumps.min() < 0 or jumps.max() > 1:
+        return None  # a laser seen twice, one without a return, or too many / too few
+    count = np.bincount(ring, minlength=beams)
+    if count.min() < ORDER_MIN_RING_POINTS:
+        return None
+    mean = np.bincount(ring, weights=s, minlength=beams) / count
+    gaps = np.diff(mean)
+    if not (np.all(gaps < 0) or np.all(gaps > 0)):
+        return None
+    if beams > 1:
+        half_gap = np.float32(0.5 * float(np.abs(gaps).min()))
+        inside = jumps == 0
+        rough = np.count_nonzero(inside & (np.abs(np.diff(s)) > half_gap))
+        if rough > _ORDER_MAX_ROUGH_SHARE * max(1, int(np.count_nonzero(inside))):
+            return None
+    top_first = beams > 1 and bool(gaps[0] < 0)
+    # Elevation rank, 0 = lowest (the ROS driver's numbering).
+    return ((beams - 1) - ring if top_first else ring).astype(np.int16)
+
+
+def _refined_cut(
+    theta: npt.NDArray[np.float64], s: npt.NDArray[np.float32], ring: npt.NDArray[np.int64]
+) -> float | None:
+    """The cut (turns) at the laser changes: around each boundary of the provisional rings
+    ``ring`` (M,) (±``_ORDER_WINDOW`` returns) the consecutive pair whose sin(elevation)
+    ``s`` (M,) changes most in the direction the rings run (the mean of the first and last
+    ring tells which); the median over boundaries of the azimuth halfway across, each taken
+    back to the first turn. None without a boundary."""
+    b = np.flatnonzero(np.diff(ring) != 0) + 1  # first return of each later ring
+    m = theta.size
+    if b.size == 0 or m < 2:
+        return None
+    down = float(np.sign(s[b[-1]:].mean() - s[: b[0]].mean())) or 1.0
+    win = np.clip(b[:, None] + np.arange(-_ORDER_WINDOW, _ORDER_WINDOW + 1)[None, :], 1, m - 1)
+    change = (s[win] - s[win - 1]) * np.float32(down)
+    j = win[np.arange(b.size), np.argmax(change, axis=1)]
+    mid = 0.5 * (theta[j] + theta[j - 1])
+    # boundary j sits ring[j] whole turns after the cut
+    return float(np.median(mid - (ring[j] - ring[0])))
