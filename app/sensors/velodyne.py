@@ -295,5 +295,5 @@ def _refined_cut(
     change = (s[win] - s[win - 1]) * np.float32(down)
     j = win[np.arange(b.size), np.argmax(change, axis=1)]
     mid = 0.5 * (theta[j] + theta[j - 1])
-    # boundary j sits ring[j] whole turns after the cut
-    return float(np.median(mid - (ring[j] - ring[0])))
+    # The change found near boundary b starts ring[b]: it sits that many turns after the cut.
+    return float(np.median(mid - (ring[b] - ring[0])))
