@@ -42,6 +42,10 @@ class NoMatchingProfile(InvalidParameter):
     def details(self) -> dict[str, object]:
         return {"candidates": self.candidates}
 
+    def __reduce__(self) -> tuple[type[NoMatchingProfile], tuple[str, list[dict[str, object]]]]:
+        # Rebuilt with its candidates (a pipeline slot pickles it to its worker).
+        return type(self), (str(self), self.candidates)
+
 
 class NotFound(LidarSegError):
     """Unknown sensor profile or version."""

@@ -47,6 +47,10 @@ class SegmentJob:
     min_confidence: float | None = None
     #: The request id, for the pipeline's own log lines.
     request_id: str = ""
+    #: (profile, version) pairs the worker serves when it hands the job over: a pipeline slot
+    #: that serves another version refreshes first, so a version just activated through this
+    #: worker labels the next scan (not only after the slot's next periodic refresh).
+    versions: tuple[tuple[str, int], ...] = ()
 
 
 @dataclass

@@ -53,7 +53,15 @@ _TICKS = os.sysconf("SC_CLK_TCK")
 
 
 class PipelineCrashed(RuntimeError):
-    """The pipeline failed in a way that is ours to fix (a 500 with the request id)."""
+    """The pipeline failed in a way that is ours to fix (a 500 with the request id).
+
+    ``error_kind`` is the ``kind`` label of ``lidarseg_errors_total`` it is counted under: what
+    failed in the pipeline process (``"decoder_failure"``) or ``"internal"``.
+    """
+
+    def __init__(self, message: str, error_kind: str = "internal") -> None:
+        super().__init__(message)
+        self.error_kind = error_kind
 
 
 class Pipeline(Protocol):
@@ -285,7 +293,9 @@ class ProcessPipeline:
             raise ScanTooExpensive(budget_message(self.settings.scan_cpu_budget_s))
         if kind == "died":
             raise PipelineCrashed(f"the pipeline process of slot {slot} ended during a scan")
-        raise PipelineCrashed(f"the pipeline failed on this scan (slot {slot})")
+        kind_of_crash = payload if isinstance(payload, str) and payload else "internal"
+        raise PipelineCrashed(f"the pipeline failed on this scan (slot {slot}): {kind_of_crash}",
+                              kind_of_crash)
 
 
 _CONTEXT_LOCK = threading.Lock()

@@ -7,9 +7,15 @@ under a second instead of the ~3 s of a fresh interpreter).
 
 Conversation over one duplex pipe, parent -> child: ``(SegmentJob)`` then the body as raw
 bytes; child -> parent: ``("ready", pid)`` once, then per job ``("ok", SegmentOutcome,
-recycle)``, ``("error", LidarSegError, recycle)`` or ``("crash", None, recycle)``. ``recycle``
-asks the parent to replace the child (its memory stayed above ``slot_max_rss_mib``). ``None``
-from the parent, or the pipe closing, ends the child.
+recycle)``, ``("error", LidarSegError, recycle)`` or ``("crash", kind, recycle)``, where
+``kind`` is the failed exception's ``error_kind`` (e.g. ``"decoder_failure"``) or
+``"internal"``: the parent counts the 500 under that kind in ``lidarseg_errors_total``, as if
+the pipeline had run in its own process. ``recycle`` asks the parent to replace the child (its
+memory stayed above ``slot_max_rss_mib``). ``None`` from the parent, or the pipe closing, ends
+the child.
+
+A job names the profile versions its worker serves (:attr:`SegmentJob.versions`): a child
+serving another one follows the store's ACTIVE files before the scan.
 """
 
 from __future__ import annotations
@@ -111,7 +117,7 @@ def slot_main(conn: Connection, settings: Settings, index: int) -> None:
             body = conn.recv_bytes()
         except (EOFError, OSError):
             return  # the parent is gone
-        if time.monotonic() - refreshed > settings.reload_interval_s:
+        if time.monotonic() - refreshed > settings.reload_interval_s or _behind(service, job):
             refreshed = _refresh(service, index)
         reply = _serve(service, body, job, index)
         del body
@@ -138,13 +144,32 @@ def _refresh(service: LidarSegService, index: int) -> float:
     return time.monotonic()
 
 
+def _behind(service: LidarSegService, job: SegmentJob) -> bool:
+    """True when the worker serves a profile version this slot does not (e.g. one activated
+    through the worker a moment ago)."""
+    serving = service.registry.serving()
+    for name, version in job.versions:
+        seg = serving.get(name)
+        if seg is None or seg.version != version:
+            return True
+    return False
+
+
+def crash_kind(exc: BaseException) -> str:
+    """The ``kind`` label a pipeline failure is counted under: the exception's own
+    ``error_kind`` (``app.formats.DecoderFailure``: ``"decoder_failure"``), else ``"internal"``."""
+    kind = getattr(exc, "error_kind", None)
+    return kind if isinstance(kind, str) and kind else "internal"
+
+
 def _serve(service: LidarSegService, body: bytes, job: SegmentJob,
            index: int) -> tuple[str, object]:
     try:
         return "ok", run_job(service, body, job)
     except LidarSegError as exc:
         return "error", portable_error(exc)
-    except Exception:
-        # The traceback stays in this log, under the request id the client gets.
+    except Exception as exc:
+        # The traceback stays in this log, under the request id the client gets; the parent
+        # gets the kind to count it under.
         log.exception("request %s: unhandled error in pipeline slot %d", job.request_id, index)
-        return "crash", None
+        return "crash", crash_kind(exc)

@@ -4,14 +4,15 @@ Without ``sensor=`` (:func:`route`) a profile is chosen only when the scan's mea
 (:mod:`app.sensors.structure`: range-image grid and row elevations, ring elevations, or the
 elevations of an unorganised cloud) matches the profile's beam layout
 (:mod:`app.sensors.layout`; the shipped profiles' from :mod:`app.sensors.known`) *and* its
-intensity values can be in the profile's units. Otherwise :class:`NoMatchingProfile` (422)
-lists every candidate with what it expects and how to register the sensor. A profile without a
+intensity values can be in the profile's units. Otherwise :class:`NoMatchingProfile` (422):
+one short sentence (what was seen, how to register the sensor) and ``candidates``, every
+profile with what it expects and the measured mismatch. A profile without a
 known layout is never chosen automatically (it is listed, to be named with ``sensor=``).
 
 With ``sensor=`` (:func:`check_explicit`) the named profile is used unless the scan clearly
 contradicts it (another beam count or beam elevations, or intensity outside its units): then
-422 says what was seen and what was expected. Scans without a return are never refused (every
-label is 0 whatever the profile).
+422 says what was seen and what was expected (the numbers in ``candidates``, as above).
+Scans without a return are never refused (every label is 0 whatever the profile).
 
 Either way the decision carries the range-image grid the scan was found to form, so an
 ouster-sdk (beam-major) frame of a sensor whose profile was fitted on column-major RELLIS
@@ -39,13 +40,10 @@ from app.sensors.structure import (
     units_compatible,
 )
 
-#: How to register a sensor, appended to every refusal.
-REGISTER_HINT = (
-    "register the sensor with POST /profiles {\"name\", \"from\": BASE, \"ouster_metadata\": "
-    "{...}} or {\"name\", \"from\", \"velodyne_calibration\": \"<YAML>\"} (CLI: lidarseg "
-    "profiles create NAME --from BASE --ouster-metadata META.json | --velodyne-calibration "
-    "FILE.yaml)"
-)
+#: How to register a sensor, appended to every refusal (the details are in ``candidates``).
+REGISTER_HINT = "register the sensor with POST /profiles or lidarseg profiles create"
+#: Longest refusal message: one sentence a user can act on; the numbers go to ``candidates``.
+MAX_MESSAGE_CHARS = 300
 
 
 @dataclass(frozen=True)
@@ -174,8 +172,10 @@ def route(
                                _reason(structure, matches[0], [a.name for a in matches[1:]]),
                                structure.grid)
     raise NoMatchingProfile(
-        f"no sensor profile matches this scan ({structure.describe()}, "
-        f"{found[0].units_seen}); {REGISTER_HINT}",
+        _fit(f"no sensor profile matches this scan ({structure.describe()}); the candidates "
+             f"say what each profile expects; {REGISTER_HINT}",
+             f"no sensor profile matches this scan; the candidates say what each profile "
+             f"expects; {REGISTER_HINT}"),
         [a.candidate() for a in found],
     )
 
@@ -183,7 +183,9 @@ def route(
 def check_explicit(
     scan: Scan, name: str, profile: SensorProfile, *, intensity_scale: float | None = None
 ) -> RoutingDecision:
-    """The decision for ``sensor=name``; InvalidParameter (422) when the scan contradicts it.
+    """The decision for ``sensor=name``; NoMatchingProfile (an InvalidParameter, 422) when the
+    scan contradicts it: its message says what was seen and expected, its one candidate (the
+    named profile) carries every mismatch with the numbers.
 
     A contradiction is a measured structure that does not match the profile's layout (another
     beam count, other beam elevations) or intensity values outside its units (not checked when
@@ -195,19 +197,34 @@ def check_explicit(
     if structure.returns == 0 or evidence.count == 0:
         return RoutingDecision(name, "explicit", structure.grid)
     a = assess(name, profile, structure, scan, evidence, check_units=intensity_scale is None)
-    problems = []
+    # (what the profile expects, what was measured against it), the structure first.
+    problems: list[tuple[str, str]] = []
     if a.structure is not None and a.structure.ok is False:
-        problems.append(a.structure.detail)
+        assert a.layout is not None
+        problems.append((a.layout.describe(), a.structure.detail))
     if not a.units_ok:
-        problems.append(f"{a.units_seen} is not in {a.units} units")
+        problems.append((f"intensity in {a.units} units", f"{a.units_seen}"))
     if problems:
-        expects = a.layout.describe() if a.layout is not None else "its sensor"
-        raise InvalidParameter(
-            f"the scan is {structure.describe()} but profile {name!r} expects {expects} with "
-            f"intensity in {a.units} units ({'; '.join(problems)}); omit sensor= to route it "
-            f"to a matching profile, or {REGISTER_HINT}"
+        expects, detail = problems[0]
+        seen = structure.describe()
+        tail = f"omit sensor= to route it, or {REGISTER_HINT}"
+        raise NoMatchingProfile(
+            _fit(f"the scan is {seen}, but profile {name!r} expects {expects} ({detail}); "
+                 f"{tail}",
+                 f"the scan is {seen}, but profile {name!r} expects {expects}; {tail}",
+                 f"the scan contradicts profile {name!r} (see candidates); {tail}"),
+            [a.candidate()],
         )
     return RoutingDecision(name, "explicit", structure.grid)
+
+
+def _fit(*variants: str) -> str:
+    """The first (most detailed) of ``variants`` within :data:`MAX_MESSAGE_CHARS`, else the
+    last one cut to it."""
+    for text in variants:
+        if len(text) <= MAX_MESSAGE_CHARS:
+            return text
+    return variants[-1][: MAX_MESSAGE_CHARS - 3] + "..."
 
 
 def summarise(structure: ScanStructure) -> dict[str, Any]:

@@ -176,6 +176,8 @@ async def segment(
         ego_box=box,
         min_confidence=min_confidence,
         request_id=str(state.get("request_id", "")),
+        versions=tuple((name, seg.version) for name, seg in service.registry.serving().items()
+                       if seg.version is not None),
     )
     out = await pipeline.run(slot, body, job)
     del body

@@ -1,0 +1,153 @@
+"""The process pipeline (the server's default) through a TestClient: real pipeline child
+processes behind the app, and what crosses the pipe from them.
+
+The other API tests run the pipeline in the threadpool (``tests/api/helpers.make_settings``);
+real servers (tests/hostile, tests/e2e) exercise the process pipeline from outside. To make a
+decoder fail *inside* a child, the children here are started with the ``spawn`` context and
+run :func:`_slot_with_a_failing_npy_decoder` (this module, imported by the child), which breaks
+the npy decoder's ``np.load`` in the child only and then serves as a slot does. (Forking the
+test process instead can hang the child: OpenMP's threads do not survive a fork.)
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import pickle
+from collections.abc import Iterator
+from multiprocessing.connection import Connection
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from prometheus_client import REGISTRY
+
+import app.api.pipeline as pipeline_module
+import app.api.slot as slot_module
+from app.api.pipeline import PipelineCrashed
+from app.api.slot import crash_kind, slot_main
+from app.config import Settings
+from app.errors import NoMatchingProfile
+from app.formats import DecoderFailure, encode_scan
+from app.formats import npy as npy_format
+from app.main import create_app
+from app.store import ModelStore
+from tests.api.helpers import OUSTER, TOKEN, assert_error, kitti_bytes, make_settings
+from tests.simulator import SimulatedScan
+
+NPY = "application/x-npy"
+OCTET = "application/octet-stream"
+
+
+def _errors(kind: str) -> float:
+    return REGISTRY.get_sample_value("lidarseg_errors_total", {"kind": kind}) or 0.0
+
+
+def _fail(*args: object, **kwargs: object) -> object:
+    raise MemoryError("numpy could not allocate the array")
+
+
+def _slot_with_a_failing_npy_decoder(conn: Connection, settings: Settings, index: int) -> None:
+    """A pipeline slot whose npy decoder fails as numpy would without memory (child only)."""
+    npy_format.np.load = _fail  # type: ignore[assignment]
+    slot_main(conn, settings, index)
+
+
+@pytest.fixture
+def failing_npy_in_children(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """Pipeline children that run :func:`_slot_with_a_failing_npy_decoder`."""
+    monkeypatch.setattr(pipeline_module, "_forkserver_context",
+                        lambda: multiprocessing.get_context("spawn"))
+    monkeypatch.setattr(slot_module, "slot_main", _slot_with_a_failing_npy_decoder)
+    yield
+
+
+def test_a_decoder_failure_in_a_pipeline_process_is_counted_as_decoder_failure(
+    store_dir: Path, sim: SimulatedScan, failing_npy_in_children: None,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    settings = make_settings(store_dir, pipeline="process", pipeline_slots=1)
+    body = encode_scan(sim.scan, NPY)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        assert c.app.state.pipeline.status()["mode"] == "process"  # type: ignore[attr-defined]
+        decoder, internal = _errors("decoder_failure"), _errors("internal")
+        with caplog.at_level(logging.ERROR):
+            resp = c.post("/segment", params={"sensor": OUSTER}, content=body,
+                          headers={"Content-Type": NPY, "X-Request-ID": "rid-slot-decode"})
+        msg = assert_error(resp, 500)
+        assert msg == "internal error; see the server log (request id rid-slot-decode)"
+        assert "MemoryError" not in resp.text and "decoder" not in resp.text
+        assert _errors("decoder_failure") == decoder + 1
+        assert _errors("internal") == internal
+        logged = [r for r in caplog.records if "rid-slot-decode" in r.getMessage()]
+        assert logged and logged[0].exc_info is not None
+        crashed = logged[0].exc_info[1]
+        assert isinstance(crashed, PipelineCrashed) and crashed.error_kind == "decoder_failure"
+        # The slot keeps serving: a body the patched decoder does not touch is labelled.
+        ok = c.post("/segment", params={"sensor": OUSTER}, content=kitti_bytes(sim.scan),
+                    headers={"Content-Type": OCTET})
+        assert ok.status_code == 200, ok.text
+
+
+def test_crash_kinds() -> None:
+    assert crash_kind(DecoderFailure("npy")) == "decoder_failure"
+    assert crash_kind(ZeroDivisionError()) == "internal"
+    assert PipelineCrashed("x").error_kind == "internal"
+
+
+def test_a_routing_refusal_crosses_the_pipe_with_its_candidates(store_dir: Path) -> None:
+    exc = NoMatchingProfile("no sensor profile matches this scan", [{"sensor": OUSTER}])
+    again = pickle.loads(pickle.dumps(exc))
+    assert type(again) is NoMatchingProfile and again.candidates == [{"sensor": OUSTER}]
+    assert str(again) == str(exc)
+    # Through a real child: 4 points on a 128-beam-like fan match no profile.
+    settings = make_settings(store_dir, pipeline="process", pipeline_slots=1)
+    with TestClient(create_app(settings)) as c:
+        body = _fan_bytes()
+        resp = c.post("/segment", content=body, headers={"Content-Type": OCTET})
+        assert_error(resp, 422, contains="no sensor profile matches")
+        names = {cand["sensor"] for cand in resp.json()["candidates"]}
+        assert OUSTER in names
+
+
+def _fan_bytes() -> bytes:
+    """16 beams evenly spread over ±20° (no shipped profile's beams), 1,000 azimuths each:
+    16,000 points, no grid shape of that count, so an unorganised cloud; 8-bit intensity."""
+    el = np.deg2rad(np.linspace(20.0, -20.0, 16))
+    az = np.linspace(0, 2 * np.pi, 1000, endpoint=False)
+    e, a = np.meshgrid(el, az)
+    r = 20.0
+    xyz = np.stack([r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)], -1)
+    inten = np.full(e.shape, 40.0)
+    rows = np.concatenate([xyz.reshape(-1, 3), inten.reshape(-1, 1)], axis=1)
+    return rows.astype("<f4").tobytes()
+
+
+def test_a_version_activated_through_the_worker_labels_the_next_scan(
+    store_dir: Path, sim: SimulatedScan,
+) -> None:
+    """The pipeline child follows the worker at once, not at its next periodic refresh (an
+    hour away here)."""
+    store = ModelStore(store_dir)
+    files = store.verify(OUSTER, 1)
+    files.pop("checksums.json", None)
+    assert store.publish(OUSTER, files, activate=False) == 2
+    settings = make_settings(store_dir, pipeline="process", pipeline_slots=1,
+                             reload_interval_s=3600.0)
+    admin = {"Authorization": f"Bearer {TOKEN}"}
+
+    def served() -> str:
+        resp = c.post("/segment", params={"sensor": OUSTER}, content=kitti_bytes(sim.scan),
+                      headers={"Content-Type": OCTET})
+        assert resp.status_code == 200, resp.text
+        return resp.headers["X-Profile-Version"]
+
+    with TestClient(create_app(settings)) as c:
+        assert served() == "1"
+        assert c.post(f"/profiles/{OUSTER}/activate", params={"version": 2},
+                      headers=admin).status_code == 200
+        assert served() == "2"
+        assert c.post(f"/profiles/{OUSTER}/activate", params={"version": 1},
+                      headers=admin).status_code == 200
+        assert served() == "1"
