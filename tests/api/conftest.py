@@ -81,3 +81,12 @@ def sim_velodyne() -> SimulatedScan:
     inten = np.clip(np.round(base.scan.intensity / 4.0), 0, 255).astype(np.float32)
     base.scan = Scan(base.scan.xyz, inten)
     return base
+
+
+@pytest.fixture(scope="session")
+def sim_unknown() -> SimulatedScan:
+    """A scan of a sensor no profile describes: 16 beams evenly spread over ±20° (no Ouster
+    or Velodyne of the store has such beams), 1,000 azimuths, no-return points dropped and
+    shuffled (no grid shape of its point count), raw counts."""
+    return unorganised(simulate(default_scene(), rows=16, cols=1000, gain=OUSTER_LIKE_GAIN,
+                                quantize=True, elevation_deg=(-20.0, 20.0)))

@@ -35,7 +35,9 @@ def test_readyz_when_loaded(client: TestClient) -> None:
     }
 
 
-def test_corrupt_active_version_is_503_and_says_why(store_dir: Path, sim: SimulatedScan) -> None:
+def test_corrupt_active_version_is_503_and_says_why(
+    store_dir: Path, sim: SimulatedScan, sim_velodyne: SimulatedScan
+) -> None:
     (store_dir / OUSTER / "1" / "alpha.onnx").write_bytes(b"not an onnx model")
     with TestClient(create_app(make_settings(store_dir))) as c:
         assert c.get("/healthz").status_code == 200
@@ -47,13 +49,21 @@ def test_corrupt_active_version_is_503_and_says_why(store_dir: Path, sim: Simula
         assert body["profiles"][OUSTER]["serving"] is None
         assert "checksum" in body["profiles"][OUSTER]["error"]
         assert body["profiles"][VELODYNE]["serving"] == 1
-        # The broken profile answers 503; the healthy one keeps serving.
+        # The broken profile answers 503; the healthy one keeps serving (a scan of its own
+        # sensor: a 64-beam scan named as a VLP-32C's would be a 422).
         seg = c.post("/segment", params={"sensor": OUSTER}, content=kitti_bytes(sim.scan),
                      headers={"Content-Type": "application/octet-stream"})
         assert_error(seg, 503, contains=OUSTER)
-        ok = c.post("/segment", params={"sensor": VELODYNE}, content=kitti_bytes(sim.scan),
+        ok = c.post("/segment", params={"sensor": VELODYNE},
+                    content=kitti_bytes(sim_velodyne.scan),
                     headers={"Content-Type": "application/octet-stream"})
-        assert ok.status_code == 200
+        assert ok.status_code == 200, ok.text
+        assert ok.headers["X-Sensor-Profile"] == VELODYNE
+        # Without sensor= the scan of the broken profile's sensor is not given to another.
+        auto = c.post("/segment", content=kitti_bytes(sim.scan),
+                      headers={"Content-Type": "application/octet-stream"})
+        assert_error(auto, 422, contains="no sensor profile matches")
+        assert [cand["sensor"] for cand in auto.json()["candidates"]] == [VELODYNE]
 
 
 def test_empty_store_is_not_ready(tmp_path: Path) -> None:

@@ -18,7 +18,6 @@ from collections.abc import Iterator
 from multiprocessing.connection import Connection
 from pathlib import Path
 
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from prometheus_client import REGISTRY
@@ -33,7 +32,7 @@ from app.formats import DecoderFailure, encode_scan
 from app.formats import npy as npy_format
 from app.main import create_app
 from app.store import ModelStore
-from tests.api.helpers import OUSTER, TOKEN, assert_error, kitti_bytes, make_settings
+from tests.api.helpers import OUSTER, TOKEN, VELODYNE, assert_error, kitti_bytes, make_settings
 from tests.simulator import SimulatedScan
 
 NPY = "application/x-npy"
@@ -96,32 +95,20 @@ def test_crash_kinds() -> None:
     assert PipelineCrashed("x").error_kind == "internal"
 
 
-def test_a_routing_refusal_crosses_the_pipe_with_its_candidates(store_dir: Path) -> None:
+def test_a_routing_refusal_crosses_the_pipe_with_its_candidates(
+    store_dir: Path, sim_unknown: SimulatedScan
+) -> None:
     exc = NoMatchingProfile("no sensor profile matches this scan", [{"sensor": OUSTER}])
     again = pickle.loads(pickle.dumps(exc))
     assert type(again) is NoMatchingProfile and again.candidates == [{"sensor": OUSTER}]
     assert str(again) == str(exc)
-    # Through a real child: 4 points on a 128-beam-like fan match no profile.
+    # Through a real child: a scan of a sensor no profile describes.
     settings = make_settings(store_dir, pipeline="process", pipeline_slots=1)
     with TestClient(create_app(settings)) as c:
-        body = _fan_bytes()
-        resp = c.post("/segment", content=body, headers={"Content-Type": OCTET})
+        resp = c.post("/segment", content=kitti_bytes(sim_unknown.scan),
+                      headers={"Content-Type": OCTET})
         assert_error(resp, 422, contains="no sensor profile matches")
-        names = {cand["sensor"] for cand in resp.json()["candidates"]}
-        assert OUSTER in names
-
-
-def _fan_bytes() -> bytes:
-    """16 beams evenly spread over ±20° (no shipped profile's beams), 1,000 azimuths each:
-    16,000 points, no grid shape of that count, so an unorganised cloud; 8-bit intensity."""
-    el = np.deg2rad(np.linspace(20.0, -20.0, 16))
-    az = np.linspace(0, 2 * np.pi, 1000, endpoint=False)
-    e, a = np.meshgrid(el, az)
-    r = 20.0
-    xyz = np.stack([r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)], -1)
-    inten = np.full(e.shape, 40.0)
-    rows = np.concatenate([xyz.reshape(-1, 3), inten.reshape(-1, 1)], axis=1)
-    return rows.astype("<f4").tobytes()
+        assert {cand["sensor"] for cand in resp.json()["candidates"]} == {OUSTER, VELODYNE}
 
 
 def test_a_version_activated_through_the_worker_labels_the_next_scan(

@@ -20,6 +20,7 @@ from app.profiles import EgoBox
 from app.scan import Scan
 from app.service import LidarSegService
 from tests.api.helpers import OUSTER, VELODYNE, assert_error, kitti_bytes, make_settings
+from tests.hostile.helpers import assert_sentence
 from tests.simulator import SimulatedScan
 
 OCTET = "application/octet-stream"
@@ -223,6 +224,43 @@ def test_routing_without_sensor(
     assert resp.headers["X-Points"] == str(len(sim_velodyne.scan))
     labels = labels_of(resp)
     assert labels.shape == (len(sim_velodyne.scan),)
+
+
+def test_a_scan_no_profile_matches_is_422_with_candidates(
+    client: TestClient, sim_unknown: SimulatedScan
+) -> None:
+    """SPEC: without sensor=, a profile only when the scan's structure matches it; else 422
+    ``{"error", "candidates"}``: one short sentence, the numbers in the candidates."""
+    resp = post(client, kitti_bytes(sim_unknown.scan))
+    msg = assert_sentence(resp, 422, contains="no sensor profile matches this scan")
+    assert "unorganised" in msg and "POST /profiles" in msg and len(msg) <= 300
+    candidates = {c["sensor"]: c for c in resp.json()["candidates"]}
+    assert set(candidates) == {OUSTER, VELODYNE}
+    assert "OS1-64, 64 beams" in candidates[OUSTER]["expects"]
+    assert "Velodyne VLP-32C, 32 beams" in candidates[VELODYNE]["expects"]
+    assert "expected beam elevations" in candidates[VELODYNE]["mismatch"]
+    # The same scan named as either profile's: refused too, saying what was expected.
+    for name, model in ((OUSTER, "OS1-64"), (VELODYNE, "Velodyne VLP-32C")):
+        resp = post(client, kitti_bytes(sim_unknown.scan), sensor=name)
+        assert f"expects {model}" in assert_sentence(resp, 422)
+        assert [c["sensor"] for c in resp.json()["candidates"]] == [name]
+
+
+def test_a_sensor_the_scan_contradicts_is_422_saying_what_was_seen_and_expected(
+    client: TestClient, sim: SimulatedScan, sim_velodyne: SimulatedScan
+) -> None:
+    resp = post(client, kitti_bytes(sim.scan), sensor=VELODYNE)
+    msg = assert_sentence(resp, 422, contains="organised 64 x 512 column-major range image")
+    assert f"profile {VELODYNE!r} expects Velodyne VLP-32C, 32 beams" in msg
+    assert "64 beams seen, 32 expected" in msg and "omit sensor=" in msg
+    (cand,) = resp.json()["candidates"]
+    assert cand["sensor"] == VELODYNE and "64 beams seen, 32 expected" in cand["mismatch"]
+    resp = post(client, kitti_bytes(sim_velodyne.scan), sensor=OUSTER)
+    msg = assert_sentence(resp, 422, contains=f"profile {OUSTER!r} expects OS1-64, 64 beams")
+    assert resp.json()["candidates"][0]["sensor"] == OUSTER
+    # Each scan is served by its own sensor's profile.
+    assert post(client, kitti_bytes(sim.scan), sensor=OUSTER).status_code == 200
+    assert post(client, kitti_bytes(sim_velodyne.scan), sensor=VELODYNE).status_code == 200
 
 
 def test_accept_negotiation() -> None:

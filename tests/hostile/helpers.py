@@ -42,12 +42,32 @@ def assert_sentence(resp: httpx.Response, status: int, *, contains: str | None =
     """``status`` with a body of exactly ``{"error": one sentence}``; returns the sentence.
 
     On top of :func:`tests.api.helpers.assert_error` (one line, no traceback, no internal path,
-    10-400 characters): no second sentence and no other key.
+    10-400 characters): no second sentence and no other key, except the ``candidates`` of a
+    routing refusal (422, SPEC: ``{"error", "candidates"}``; see :func:`assert_candidates`).
     """
     msg = assert_error(resp, status, contains=contains)
-    assert set(resp.json()) == {"error"}, resp.text
+    body = resp.json()
+    if status == 422 and "candidates" in body:
+        assert set(body) == {"error", "candidates"}, resp.text
+        assert_candidates(body["candidates"])
+    else:
+        assert set(body) == {"error"}, resp.text
     assert not _SECOND_SENTENCE.search(msg), f"more than one sentence: {msg!r}"
     return msg
+
+
+def assert_candidates(candidates: object) -> None:
+    """A routing refusal's ``candidates``: one entry per profile considered, each naming the
+    profile, what it expects and what of the scan did not match it."""
+    assert isinstance(candidates, list) and candidates, candidates
+    for cand in candidates:
+        assert isinstance(cand, dict) and set(cand) == {"sensor", "expects", "mismatch"}, cand
+        assert isinstance(cand["sensor"], str) and cand["sensor"], cand
+        expects = cand["expects"]
+        assert isinstance(expects, str) and ("beams" in expects
+                                             or "unknown beam layout" in expects), cand
+        # A refusal: every profile considered failed on something, and says what.
+        assert isinstance(cand["mismatch"], str) and cand["mismatch"], cand
 
 
 def assert_healthy(http: TestClient | httpx.Client) -> None:

@@ -39,9 +39,23 @@ Files = list[tuple[str, tuple[str, bytes, str]]]
 @pytest.fixture(scope="module")
 def small_pair() -> tuple[bytes, bytes]:
     """A 64 x 768 labelled scan (768 KiB: its upload stays in memory, under the 1 MiB spool
-    threshold) with at least 50 points of every class beyond 6 m."""
+    threshold) with at least 50 points of every class beyond 6 m: refit input only (768
+    columns is no Ouster mode, so /segment would refuse it as no sensor's scan; the tests
+    segment ``os1_body`` and ``vlp_body``)."""
     s = simulate(default_scene(), rows=64, cols=768, gain=OUSTER_LIKE_GAIN, quantize=True)
     return kitti_bytes(s.scan), s.labels.astype("<u4").tobytes()
+
+
+@pytest.fixture(scope="module")
+def os1_body(sim: SimulatedScan) -> bytes:
+    """A 64 x 512 OS1-64-like scan (an OS1-64's beams, raw counts): what OUSTER serves."""
+    return kitti_bytes(sim.scan)
+
+
+@pytest.fixture(scope="module")
+def vlp_body(sim_velodyne: SimulatedScan) -> bytes:
+    """An unorganised scan with the VLP-32C's beams and 8-bit intensity: what VELODYNE serves."""
+    return kitti_bytes(sim_velodyne.scan)
 
 
 def mode_files(pair: tuple[bytes, bytes]) -> Files:
@@ -109,9 +123,9 @@ def _phase(store: Path, old_versions: list[int], old_active: int) -> str:
 
 
 def test_kill_9_during_refits_leaves_a_loadable_store(
-    store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes]
+    store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes], os1_body: bytes
 ) -> None:
-    body = small_pair[0]
+    body = os1_body
     server = start_server((store_template, False), tmp_path / "run0")
     phases: list[str] = []
     try:
@@ -177,7 +191,7 @@ def test_kill_9_during_refits_leaves_a_loadable_store(
 
 # ------------------------------------------------------------------ concurrent refits
 def test_concurrent_refits_on_two_workers_publish_distinct_complete_versions(
-    store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes]
+    store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes], os1_body: bytes
 ) -> None:
     server = start_server((store_template, False), tmp_path / "w2", workers=2)
     try:
@@ -211,14 +225,14 @@ def test_concurrent_refits_on_two_workers_publish_distinct_complete_versions(
         active = ms.active_version(OUSTER)
         assert active in published
         time.sleep(1.0)  # five reload polls: both workers follow ACTIVE
-        seen = {served_version(server.url, small_pair[0]) for _ in range(8)}
+        seen = {served_version(server.url, os1_body) for _ in range(8)}
         assert seen == {str(active)}
     finally:
         stop_server(server)
 
 
 def test_a_held_store_lock_is_a_409_and_nothing_else_changes(
-    store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes]
+    store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes], os1_body: bytes
 ) -> None:
     """Another writer (here: this test, from outside the app) holds the profile's flock."""
     store = Path(shutil.copytree(store_template, tmp_path / "store"))
@@ -230,7 +244,7 @@ def test_a_held_store_lock_is_a_409_and_nothing_else_changes(
             resp = c.post("/calibrate/modes", params={"sensor": OUSTER, "activate": "true"},
                           files=mode_files(small_pair), headers=ADMIN)
             assert_sentence(resp, 409, contains="retry")
-            seg = c.post("/segment", params={"sensor": OUSTER}, content=small_pair[0],
+            seg = c.post("/segment", params={"sensor": OUSTER}, content=os1_body,
                          headers={"Content-Type": OCTET})
             assert seg.status_code == 200 and seg.headers["X-Profile-Version"] == "1"
             assert_store_intact(store, before)
@@ -241,7 +255,8 @@ def test_a_held_store_lock_is_a_409_and_nothing_else_changes(
 
 # ------------------------------------------------------------------ the disk refuses writes
 def test_a_file_size_limited_server_answers_507_for_the_refit_only(
-    store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes], sim_fit: SimulatedScan
+    store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes], sim_fit: SimulatedScan,
+    os1_body: bytes, vlp_body: bytes,
 ) -> None:
     """RLIMIT_FSIZE set on the running server (prlimit): every write past 1 KiB fails with
     EFBIG ("File too large"), as a full disk would fail it; Python ignores SIGXFSZ."""
@@ -261,15 +276,15 @@ def test_a_file_size_limited_server_answers_507_for_the_refit_only(
             resp = refit(server.url, big_pair)
             assert_sentence(resp, 507, contains="buffer the upload")
             # Segmenting and everything else is unaffected; the store is as it was.
-            assert served_version(server.url, small_pair[0]) == "1"
-            assert served_version(server.url, small_pair[0], VELODYNE) == "1"
+            assert served_version(server.url, os1_body) == "1"
+            assert served_version(server.url, vlp_body, VELODYNE) == "1"
             assert httpx.get(f"{server.url}/readyz").status_code == 200
             assert_store_intact(server.store, before)
         finally:
             resource.prlimit(pid, resource.RLIMIT_FSIZE, (soft, hard))
         resp = refit(server.url, big_pair)
         assert resp.status_code == 201, resp.text
-        assert served_version(server.url, small_pair[0]) == str(resp.json()["version"])
+        assert served_version(server.url, os1_body) == str(resp.json()["version"])
     finally:
         stop_server(server)
 
@@ -293,7 +308,7 @@ def failing_fsync(monkeypatch: pytest.MonkeyPatch) -> Callable[[str], None]:
 
 def test_disk_full_at_publish_and_at_activation(
     store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes],
-    failing_fsync: Callable[[str], None],
+    failing_fsync: Callable[[str], None], os1_body: bytes,
 ) -> None:
     store = Path(shutil.copytree(store_template, tmp_path / "store"))
     with TestClient(create_app(make_settings(store))) as c:
@@ -309,7 +324,7 @@ def test_disk_full_at_publish_and_at_activation(
         msg = assert_sentence(resp, 507, contains="No space left on device")
         assert "previous one stays active" in msg
         assert_store_intact(store, before)
-        seg = c.post("/segment", params={"sensor": OUSTER}, content=small_pair[0],
+        seg = c.post("/segment", params={"sensor": OUSTER}, content=os1_body,
                      headers={"Content-Type": OCTET})
         assert seg.status_code == 200 and seg.headers["X-Profile-Version"] == "1"
 
@@ -355,7 +370,7 @@ CORRUPTIONS: dict[str, Callable[[Path], None]] = {
 
 @pytest.mark.parametrize("corruption", sorted(CORRUPTIONS))
 def test_a_corrupt_active_version_is_refused_at_load_and_readyz_tells(
-    store_template: Path, tmp_path: Path, small_pair: tuple[bytes, bytes], corruption: str
+    store_template: Path, tmp_path: Path, corruption: str, os1_body: bytes, vlp_body: bytes
 ) -> None:
     """Cf. tests/api/test_health.py (a corrupt v1); here a corrupt v2 made active on disk,
     every kind of corruption, and the operator's way out (rolling back to v1)."""
@@ -372,10 +387,10 @@ def test_a_corrupt_active_version_is_refused_at_load_and_readyz_tells(
         assert ready.json()["profiles"][OUSTER] == {"active": 2, "serving": None,
                                                     "error": msg.split(": ", 2)[2]}
         assert ready.json()["profiles"][VELODYNE]["serving"] == 1
-        seg = c.post("/segment", params={"sensor": OUSTER}, content=small_pair[0],
+        seg = c.post("/segment", params={"sensor": OUSTER}, content=os1_body,
                      headers={"Content-Type": OCTET})
         assert_sentence(seg, 503, contains=OUSTER)
-        ok = c.post("/segment", params={"sensor": VELODYNE}, content=small_pair[0],
+        ok = c.post("/segment", params={"sensor": VELODYNE}, content=vlp_body,
                     headers={"Content-Type": OCTET})
         assert ok.status_code == 200
         # Rolling back to the intact version serves again.
@@ -394,7 +409,7 @@ def live_server(store_template: Path, tmp_path: Path) -> Iterator[Server]:
 
 
 def test_a_corrupt_version_activated_behind_a_running_server_is_refused(
-    live_server: Server, small_pair: tuple[bytes, bytes]
+    live_server: Server, os1_body: bytes, vlp_body: bytes
 ) -> None:
     """ACTIVE flipped on disk (another host, a hand edit) to a corrupt version: the reload
     loop refuses it, the loaded version keeps serving, /readyz says what was refused."""
@@ -407,8 +422,8 @@ def test_a_corrupt_version_activated_behind_a_running_server_is_refused(
     assert ready["profiles"][OUSTER]["active"] == 2
     assert ready["profiles"][OUSTER]["serving"] == 1
     assert "checksum" in ready["profiles"][OUSTER]["error"]
-    assert served_version(url, small_pair[0]) == "1"
-    assert served_version(url, small_pair[0], VELODYNE) == "1"
+    assert served_version(url, os1_body) == "1"
+    assert served_version(url, vlp_body, VELODYNE) == "1"
     # Activating the corrupt version through the API is refused as well (422, see
     # tests/api/test_profiles.py); rolling ACTIVE back clears the error.
     resp = httpx.post(f"{url}/profiles/{OUSTER}/activate", params={"version": 2}, headers=ADMIN)
@@ -417,6 +432,7 @@ def test_a_corrupt_version_activated_behind_a_running_server_is_refused(
     assert resp.status_code == 200
     ready = httpx.get(f"{url}/readyz").json()
     assert ready["profiles"][OUSTER] == {"active": 1, "serving": 1, "error": None}
-    assert np.frombuffer(httpx.post(f"{url}/segment", params={"sensor": OUSTER},
-                                    content=small_pair[0],
-                                    headers={"Content-Type": OCTET}).content, "<u4").size > 0
+    again = httpx.post(f"{url}/segment", params={"sensor": OUSTER}, content=os1_body,
+                       headers={"Content-Type": OCTET})
+    assert again.status_code == 200, again.text
+    assert np.frombuffer(again.content, "<u4").size == len(os1_body) // 16

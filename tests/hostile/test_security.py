@@ -29,8 +29,10 @@ from tests.hostile.helpers import OCTET, assert_sentence, store_digest
 from tests.simulator import SimulatedScan
 
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
-#: 16 bytes that are also one KITTI row: a body made of them is a valid scan of garbage floats.
+#: 16 bytes that are also one KITTI row (a point 45 m away at elevation 0, intensity ~0).
 CANARY = b"CANARY-BODY-4711"
+#: How many of a scan's no-return rows carry the canary in :func:`_canary_body`.
+CANARY_ROWS = 64
 FAKE_TOKEN = "CANARY-TOKEN-not-the-real-one"
 BODY_LIMIT = 1 << 20
 MAX_POINTS = 1000
@@ -270,9 +272,20 @@ def test_a_store_read_error_names_no_path(store_template: Path, tmp_path: Path) 
 
 
 # ------------------------------------------------------------------ nothing secret is logged
+def _canary_body(sim: SimulatedScan) -> bytes:
+    """The simulated OS1-64-like scan with the canary as :data:`CANARY_ROWS` of its no-return
+    rows: a scan that routes to (and is labelled by) the OS1-64 profile, canary inside."""
+    rows = bytearray(kitti_bytes(sim.scan))
+    empty = np.flatnonzero(~sim.hit)
+    for i in empty[:: empty.size // CANARY_ROWS][:CANARY_ROWS]:
+        rows[16 * i:16 * (i + 1)] = CANARY
+    assert bytes(rows).count(CANARY) >= CANARY_ROWS
+    return bytes(rows)
+
+
 def _canary_requests(http: TestClient | httpx.Client, sim: SimulatedScan) -> list[int]:
     """Requests carrying the canary body or the fake token, on every path (200s, 4xx)."""
-    body = CANARY * 2048
+    body = _canary_body(sim)
     statuses = []
     for params, content in (({"sensor": OUSTER}, body), ({}, body), ({"sensor": OUSTER},
                             body + b"!"), ({"sensor": "nope"}, body)):
