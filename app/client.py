@@ -37,12 +37,19 @@ NPY = "application/x-npy"
 
 
 class LidarSegHTTPError(Exception):
-    """The server answered with an error status; ``message`` is its ``error`` sentence."""
+    """The server answered with an error status; ``message`` is its ``error`` sentence.
 
-    def __init__(self, status: int, message: str) -> None:
+    ``candidates``: a routing refusal's (422) profiles, each ``{"sensor", "expects",
+    "mismatch"}``: what each profile expects and what of the scan did not match it (empty for
+    every other error).
+    """
+
+    def __init__(self, status: int, message: str,
+                 candidates: list[dict[str, Any]] | None = None) -> None:
         super().__init__(f"HTTP {status}: {message}")
         self.status = status
         self.message = message
+        self.candidates: list[dict[str, Any]] = candidates or []
 
 
 @dataclass(frozen=True)
@@ -88,9 +95,18 @@ def _error_message(resp: httpx.Response) -> str:
     return text[:200] if text else resp.reason_phrase
 
 
+def _candidates(resp: httpx.Response) -> list[dict[str, Any]]:
+    try:
+        body = resp.json()
+    except ValueError:
+        return []
+    found = body.get("candidates") if isinstance(body, dict) else None
+    return [c for c in found if isinstance(c, dict)] if isinstance(found, list) else []
+
+
 def _check(resp: httpx.Response, *, ok: tuple[int, ...] = ()) -> httpx.Response:
     if resp.status_code >= 400 and resp.status_code not in ok:
-        raise LidarSegHTTPError(resp.status_code, _error_message(resp))
+        raise LidarSegHTTPError(resp.status_code, _error_message(resp), _candidates(resp))
     return resp
 
 

@@ -80,6 +80,18 @@ def test_profiles_activate_and_errors(api: LidarSegClient, client: TestClient) -
     assert info.value.status == 401
 
 
+def test_a_routing_refusal_carries_its_candidates(api: LidarSegClient,
+                                                 sim_unknown: SimulatedScan) -> None:
+    with pytest.raises(LidarSegHTTPError) as info:
+        api.segment(sim_unknown.scan)
+    assert info.value.status == 422 and "no sensor profile matches" in info.value.message
+    assert {c["sensor"] for c in info.value.candidates} == {OUSTER, VELODYNE}
+    assert all(c["expects"] and c["mismatch"] for c in info.value.candidates)
+    with pytest.raises(LidarSegHTTPError) as info:
+        api.profile("hokuyo")
+    assert info.value.candidates == []
+
+
 def test_calibrate_modes_from_files(api: LidarSegClient, sim_fit: SimulatedScan,
                                     tmp_path: Path) -> None:
     scan_path, label_path = tmp_path / "s.bin", tmp_path / "s.label"
