@@ -5,12 +5,19 @@
 1. copies the model store twice into a temporary folder: as it is (the *default* profile, with
    whatever classifier its active version selects) and with every active version republished
    with ``classifier = "modes"`` (the paper's mode-table path);
+   Into the default copy only (never into ``--store`` itself) it registers the sensors of
+   :data:`ONBOARDED` the way a user does, ``lidarseg profiles create NAME --from BASE
+   --ouster-metadata META.json --store COPY`` (:mod:`app.sensors.onboarding`): the OS2-128,
+   whose frame no shipped profile matches;
 2. in-process, per stage (decode, the segmenter's own stages from ``features.timing_ms`` —
    prepare, normals, α, calibration, classify and any stage a classifier adds — and encode),
-   on the RELLIS OS1-64 scan (131,072 points) and the VLP-32C scan (37,334 points);
+   on the RELLIS OS1-64 scan (131,072 points), the VLP-32C scan (37,334 points) and, with its
+   registered profile, the ouster-sdk OS2-128 frame (131,072 points, 128 x 1024, beam-major,
+   staggered);
 3. starts the real server (``python -m app serve``, through ``tests/e2e/server.py``) with one
    worker and sends each scan many times, sequentially over one keep-alive connection
-   (httpx); the mode-table store gets its own 1-worker server; then 2 workers with 4
+   (httpx; the OS2-128 frame too, after checking that without ``sensor=`` it routes to its
+   registered profile); the mode-table store gets its own 1-worker server; then 2 workers with 4
    concurrent clients (one keep-alive connection each). Latency is client-side (request sent
    to labels received); the server's ``Server-Timing`` stages are collected too;
 4. peak RSS of every worker process (``VmHWM``, start-up included, psutil finds the pids);
@@ -89,6 +96,32 @@ SCANS: dict[str, tuple[str, str]] = {
     "os1": ("rellis3d/os1/000001.bin", OUSTER),
     "vlp": ("rellis3d/vlp32c/vel000104.bin", VELODYNE),
 }
+
+
+@dataclass(frozen=True)
+class Onboarded:
+    """A sensor no shipped profile describes, registered into the bench's default store copy.
+
+    Paths are relative to ``--data``: ``scan`` a KITTI-layout frame of the sensor, ``metadata``
+    its ouster-sdk metadata JSON; ``profile`` the name registered ``--from`` ``base``.
+    """
+
+    scan: str
+    profile: str
+    base: str
+    metadata: str
+
+
+#: Registered sensors and their scans (1-worker default-profile phases only: ``http.<key>_default``
+#: and ``inprocess.<key>_default``).
+ONBOARDED: dict[str, Onboarded] = {
+    "os2": Onboarded(
+        scan="ouster-sdk/OS-2-128-U1_v2.3.0_1024x10_frame1259_xyz_sig65535.bin",
+        profile="ouster-os2-128",
+        base=OUSTER,
+        metadata="ouster-sdk/recordings/OS-2-128-U1_v2.3.0_1024x10.json",
+    ),
+}
 #: Foreign CPU (cores, averaged over a phase) above which a phase is flagged as disturbed.
 DISTURBED_CORES = 0.25
 MIB = 1 << 20
@@ -129,6 +162,9 @@ TARGETS: tuple[Target, ...] = (
            "<=", 25, ("http.os1_modes",)),
     Target("VLP-32C default profile, 1 worker, p50 (ms)", "http.vlp_default.latency_ms.p50",
            "<=", 40, ("http.vlp_default",)),
+    # Issue 12: a sensor registered with lidarseg profiles create, its own 128 x 1024 frame.
+    Target("OS2-128 registered profile, 1 worker, p50 (ms)", "http.os2_default.latency_ms.p50",
+           "<=", 35, ("http.os2_default",)),
     # One core each: the worker runs on one core, so does the 1-thread reference; the 2-thread
     # reference (both cores) is reported beside it.
     # Like for like: the reference workload is a computation on the decoded scan in one
@@ -364,6 +400,35 @@ def prepare_stores(src: Path, work: Path) -> dict[str, Any]:
     return info
 
 
+def onboard(store: Path, data: Path, sensors: dict[str, Onboarded] = ONBOARDED,
+            protected: Path | None = None) -> dict[str, Any]:
+    """Register each of ``sensors`` into ``store`` (a temporary copy) with ``lidarseg profiles
+    create`` in a subprocess, as a user would; returns per key the profile, its version and
+    layout. ``protected`` (the benchmark's ``--store``) is never written to."""
+    if protected is not None and store.resolve() == protected.resolve():
+        raise SystemExit(f"refusing to register bench sensors into {protected}: use a copy")
+    out: dict[str, Any] = {}
+    for key, sensor in sensors.items():
+        meta = data / sensor.metadata
+        if not meta.is_file():
+            raise SystemExit(f"missing metadata {meta}: pass --data pointing at the shared data")
+        cmd = [sys.executable, "-m", "app", "profiles", "create", sensor.profile, "--from",
+               sensor.base, "--ouster-metadata", str(meta), "--store", str(store)]
+        proc = subprocess.run(cmd, cwd=REPO, env={**os.environ, **PINNED_ENV},
+                              capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise SystemExit(f"lidarseg profiles create {sensor.profile} failed "
+                             f"(exit {proc.returncode}): {proc.stderr.strip()[-500:]}")
+        made = json.loads(proc.stdout)
+        lay = made["layout"]
+        out[key] = {"profile": sensor.profile, "version": made["version"], "from": sensor.base,
+                    "base_version": made["base_version"], "model": lay["model"],
+                    "beams": lay["beams"], "columns": lay["columns"],
+                    "intensity_channel": lay["intensity_channel"],
+                    "metadata": sensor.metadata}
+    return out
+
+
 def version_files(store: Path, name: str) -> tuple[dict[str, bytes], int]:
     s = ModelStore(store)
     version = s.active_version(name)
@@ -469,6 +534,16 @@ def http_sequential(
     )
     out["_labels"] = _labels(r)
     return out
+
+
+def routed_to(run: Running, body: bytes) -> dict[str, str]:
+    """Where the server routes ``body`` without ``sensor=`` (profile and X-Routing); exits
+    when it is refused: a registered sensor's own frame must route to a profile."""
+    with httpx.Client(base_url=run.server.url, timeout=60) as client:
+        r = client.post("/segment", content=body, headers={"content-type": OCTET})
+    if r.status_code != 200:
+        raise SystemExit(f"/segment without sensor= answered {r.status_code}: {r.text[:300]}")
+    return {"profile": r.headers["x-sensor-profile"], "routing": r.headers["x-routing"]}
 
 
 def _busy_workers(run: Running, before: dict[int, float]) -> int:
@@ -653,6 +728,11 @@ def table(doc: dict[str, Any]) -> str:
         "classifier of the default profile: "
         + ", ".join(f"{k} {v['classifier']} (v{v['version']})"
                     for k, v in doc["stores"]["profiles"].items()),
+        "registered for the bench (lidarseg profiles create, default store copy): "
+        + (", ".join(f"{k} {v['profile']} (v{v['version']}, {v['model']} from {v['from']}; "
+                     f"routed without sensor= to "
+                     f"{v.get('routed_without_sensor', {}).get('profile', '-')})"
+                     for k, v in doc.get("onboarded", {}).items()) or "none"),
         "",
         "HTTP (client-side latency, keep-alive)",
         f"{'case':<16}{'workers':>8}{'clients':>8}{'requests':>9}{'p50 ms':>9}{'p99 ms':>9}"
@@ -721,25 +801,29 @@ def _own_pids(run: Running) -> list[int]:
 
 def measure_inprocess(runner: PhaseRunner, stores: dict[str, Any], bodies: dict[str, bytes],
                       repeat: int) -> dict[str, np.ndarray]:
-    """Phases ``inprocess.<scan>_<variant>``; returns their labels (the HTTP phases' truth)."""
+    """Phases ``inprocess.<scan>_<variant>`` (the :data:`ONBOARDED` scans: default only);
+    returns their labels (the HTTP phases' truth)."""
     labels: dict[str, np.ndarray] = {}
     meter = LoadMeter(lambda: [os.getpid()])
-    for variant in ("default", "modes"):
-        for key, (_, profile) in SCANS.items():
-            files, version = version_files(stores[variant], profile)
-            case = f"{key}_{variant}"
-            res = runner.run(f"inprocess.{case}", partial(
-                inprocess, files, version, bodies[key], repeat, meter))
-            labels[case] = res.pop("labels")
-            print(f"in-process {case}: {res['stages_ms']}", flush=True)
+    cases = [(variant, key, profile) for variant in ("default", "modes")
+             for key, (_, profile) in SCANS.items()]
+    cases += [("default", key, sensor.profile) for key, sensor in ONBOARDED.items()]
+    for variant, key, profile in cases:
+        files, version = version_files(stores[variant], profile)
+        case = f"{key}_{variant}"
+        res = runner.run(f"inprocess.{case}", partial(
+            inprocess, files, version, bodies[key], repeat, meter))
+        labels[case] = res.pop("labels")
+        print(f"in-process {case}: {res['stages_ms']}", flush=True)
     return labels
 
 
 def measure_http(runner: PhaseRunner, doc: dict[str, Any], stores: dict[str, Any],
                  bodies: dict[str, bytes], truth: dict[str, np.ndarray], work: Path,
                  args: argparse.Namespace) -> None:
-    """Phases ``http.<scan>_<variant>`` (1 worker) and ``http.<scan>_concurrent`` (2
-    workers), peak RSS per worker, and whether every HTTP answer had the in-process labels."""
+    """Phases ``http.<scan>_<variant>`` (1 worker; the :data:`ONBOARDED` scans with the default
+    store only) and ``http.<scan>_concurrent`` (2 workers), peak RSS per worker, and whether
+    every HTTP answer had the in-process labels."""
     doc["rss_mib"] = {}
     match = True
     for variant in ("default", "modes"):
@@ -753,6 +837,15 @@ def measure_http(runner: PhaseRunner, doc: dict[str, Any], stores: dict[str, Any
                     http_sequential, run, bodies[key], profile, args.requests, 10, meter))
                 match &= bool(np.array_equal(res.pop("_labels"), truth[case]))
                 print(f"http {case}: {res['latency_ms']}", flush=True)
+            if variant == "default":
+                for key, sensor in ONBOARDED.items():
+                    doc["onboarded"][key]["routed_without_sensor"] = routed_to(
+                        run, bodies[key])
+                    res = runner.run(f"http.{key}_default", partial(
+                        http_sequential, run, bodies[key], sensor.profile, args.requests, 10,
+                        meter))
+                    match &= bool(np.array_equal(res.pop("_labels"), truth[f"{key}_default"]))
+                    print(f"http {key}_default: {res['latency_ms']}", flush=True)
             doc["rss_mib"][f"{variant}_1w"] = [peak_rss_mib(p) for p in run.worker_pids()]
     with serve(stores["default"], 2, work) as run:
         meter = LoadMeter(partial(_own_pids, run))
@@ -821,7 +914,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--retries and --retry-wait must be non-negative")
 
     bodies = {}
-    for key, (rel, _) in SCANS.items():
+    rels = {key: rel for key, (rel, _) in SCANS.items()}
+    rels.update({key: sensor.scan for key, sensor in ONBOARDED.items()})
+    for key, rel in rels.items():
         path = args.data / rel
         if not path.is_file():
             raise SystemExit(f"missing scan {path}: pass --data pointing at the shared data")
@@ -839,6 +934,8 @@ def main(argv: list[str] | None = None) -> int:
         doc["stores"] = {"source": str(shown), "profiles": stores["profiles"],
                          "modes_differs_from_default": stores["differ"]}
         print("store:", json.dumps(doc["stores"]["profiles"]), flush=True)
+        doc["onboarded"] = onboard(stores["default"], args.data, protected=args.store)
+        print("registered:", json.dumps(doc["onboarded"]), flush=True)
         truth = measure_inprocess(runner, stores, bodies, args.repeat)
         measure_http(runner, doc, stores, bodies, truth, work, args)
         measure_reference(runner, doc, stores, args)

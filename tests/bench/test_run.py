@@ -16,8 +16,11 @@ import numpy as np
 import psutil
 import pytest
 
+from app.config import Settings
+from app.formats import decode_scan
 from app.pipeline.segmenter import PROFILE_FILE
 from app.profiles import SensorProfile
+from app.service import LidarSegService
 from app.store import ModelStore
 from bench.reference import ReferenceWorkload
 from bench.run import (
@@ -25,18 +28,20 @@ from bench.run import (
     EXIT_DISTURBED,
     EXIT_FAIL,
     EXIT_PASS,
+    ONBOARDED,
     TARGETS,
     LoadMeter,
     PhaseRunner,
     check_targets,
     lookup,
     median_stages,
+    onboard,
     parse_server_timing,
     percentiles,
     prepare_stores,
     verdict,
 )
-from tests.conftest import REPO
+from tests.conftest import DATA_DIR, REPO, require
 
 STORE = REPO / "model_store"
 
@@ -75,6 +80,7 @@ def _measured(**disturbed: bool) -> dict[str, Any]:
             "os1_default": {"latency_ms": {"p50": 30.0, "p99": 71.0}},
             "os1_modes": {"latency_ms": {"p50": 25.0}},
             "vlp_default": {"latency_ms": {"p50": 12.0}},
+            "os2_default": {"latency_ms": {"p50": 35.5}},
             "os1_concurrent": {"scans_per_s": 49.9},
         },
         "speedup": {"os1_inprocess_vs_1thread": 8.0, "os1_vs_1thread": 6.0},
@@ -93,6 +99,7 @@ def test_targets_are_checked_against_the_issue_bounds() -> None:
         "http.os1_default.latency_ms.p99": "FAIL",  # 71 > 70
         "http.os1_modes.latency_ms.p50": "PASS",  # bounds are inclusive
         "http.vlp_default.latency_ms.p50": "PASS",
+        "http.os2_default.latency_ms.p50": "FAIL",  # 35.5 > 35
         "speedup.os1_inprocess_vs_1thread": "PASS",
         "http.os1_concurrent.scans_per_s": "FAIL",
         "rss_mib_max": "FAIL",
@@ -125,6 +132,7 @@ def _passing(**disturbed: bool) -> dict[str, Any]:
     doc = _measured(**disturbed)
     doc["http"]["os1_default"]["latency_ms"]["p99"] = 50.0
     doc["http"]["os1_concurrent"]["scans_per_s"] = 80.0
+    doc["http"]["os2_default"]["latency_ms"]["p50"] = 30.0
     doc["rss_mib_max"] = 300.0
     doc["targets"] = check_targets(doc)
     return doc
@@ -269,6 +277,31 @@ def test_mode_table_store_forces_the_classifier(tmp_path: Path) -> None:
     # Every other profile is forced too when (and only when) it does not use the mode table.
     vel = info["profiles"]["velodyne-vlp32c"]
     assert ("modes_version" in vel) == (vel["classifier"] != "modes")
+
+
+def test_the_bench_registers_its_sensors_into_the_copy_only(tmp_path: Path) -> None:
+    """``onboard`` runs ``lidarseg profiles create`` on the default store copy: the OS2-128
+    gets a profile there (and routes to it), the repository store never changes."""
+    require_store()
+    sensor = ONBOARDED["os2"]
+    require(DATA_DIR / sensor.metadata, DATA_DIR / sensor.scan)
+    before = sorted(p.name for p in STORE.iterdir())
+    info = prepare_stores(STORE, tmp_path / "work")
+    with pytest.raises(SystemExit, match="refusing"):
+        onboard(STORE, DATA_DIR, protected=STORE)
+    made = onboard(info["default"], DATA_DIR, protected=STORE)
+    assert made["os2"]["profile"] == sensor.profile and made["os2"]["version"] == 1
+    assert (made["os2"]["model"], made["os2"]["beams"], made["os2"]["columns"]) == (
+        "OS-2-128", 128, 1024)
+    assert sorted(p.name for p in STORE.iterdir()) == before
+    assert not (info["modes"] / sensor.profile).exists()
+    svc = LidarSegService(Settings(store=info["default"]))
+    svc.start()
+    body = (DATA_DIR / sensor.scan).read_bytes()
+    result, decision = svc.segment(decode_scan(body, "application/octet-stream"), sensor=None,
+                                   intensity_scale=None)
+    assert decision.profile == sensor.profile and result.features.organised
+    assert result.labels.shape == (128 * 1024,)
 
 
 def test_reference_workload_labels_every_return(tmp_path: Path) -> None:
