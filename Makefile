@@ -12,7 +12,7 @@ SYSTEM_LIBS := libusb-1.0-0 libgl1 libgomp1 libegl1
 TEST_SYSTEM_PKGS := chromium fonts-dejavu-core
 
 .PHONY: bootstrap system-deps build-deps apt-packages test-system-deps venv install install-test serve test lint typecheck \
-        model-store bench soak screenshots clean docker-build docker-check
+        model-store feature-audit bench soak screenshots clean docker-build docker-check
 
 # Installs the Debian packages named in $(1) that are missing (root or sudo).
 define apt_install
@@ -81,9 +81,12 @@ typecheck: install-test
 
 # Rebuild the default model_store/ from the shared data with the project's own code: fitted
 # into a fresh folder (versions start at 1) that replaces the old one only when the fit succeeded.
+# Single-threaded BLAS: the fits are then repeatable bit for bit (tests/test_model_store.py
+# refits in the same environment and compares every file with the shipped store).
+FIT_ENV := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 model-store: install-test
 	rm -rf $(STORE).new
-	$(PY) -m app.fitting.build_store --data $(DATA) --store $(STORE).new
+	$(FIT_ENV) $(PY) -m app.fitting.build_store --data $(DATA) --store $(STORE).new
 	rm -rf $(STORE) && mv $(STORE).new $(STORE)
 
 # Refresh the README's screenshots (docs/img/) on purpose: the two viewer tests that take them,
@@ -91,6 +94,11 @@ model-store: install-test
 screenshots: install-test
 	LIDARSEG_SCREENSHOTS_DIR=$(CURDIR)/docs/img $(VENV)/bin/pytest -q tests/viewer \
 	  -k "test_a_real_scan_is_segmented_drawn_and_counted and auto or test_report_page_renders_every_plot"
+
+# How the fused model's feature sets were chosen: each candidate on the held-out blocks and
+# across recordings/sensors (~15 minutes on 2 cores); writes bench/feature_audit.json.
+feature-audit: install-test
+	$(FIT_ENV) $(PY) -m app.fitting.feature_audit --data $(DATA) --out bench/feature_audit.json
 
 bench: install-test
 	$(PY) -m bench.run --data $(DATA) --out bench/results.json

@@ -402,7 +402,7 @@ def _load_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[Any, np.ndarray]
 
 
 def _fold_miou(report: dict[str, Any]) -> str:
-    """The paper-protocol spatial-fold mIoU(s) of a fit report, for the summary line."""
+    """The paper-protocol held-out-block mIoU(s) of a fit report, for the summary line."""
     val = report.get("validation")
     if not isinstance(val, dict):
         return "no validation"
@@ -412,7 +412,8 @@ def _fold_miou(report: dict[str, Any]) -> str:
     for name, entry in val.items():
         if isinstance(entry, dict) and isinstance(entry.get("paper_protocol"), dict):
             parts.append(f"{name} mIoU {entry['paper_protocol'].get('miou')}")
-    return "validation (paper protocol): " + ", ".join(parts) if parts else "no validation"
+    return ("held-out blocks (paper protocol): " + ", ".join(parts) if parts
+            else "no validation")
 
 
 def _write_report(store: Any, name: str, version: int, directory: Path,

@@ -211,7 +211,7 @@ class LidarSegService:
         """Refit ``sensor``'s fused intensity+geometry classifier; publish a new version.
 
         The profile then selects whichever classifier (fused or mode table) validates better
-        on the uploads' spatial folds; the answer says which.
+        on held-out blocks of the uploads; the answer says which.
         """
         fitted, version = self._refit_from_pairs(sensor, pairs, refit_fused, activate)
         return {

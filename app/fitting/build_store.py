@@ -75,10 +75,11 @@ VELODYNE_FUSED = FusedConfig(params=FeatureParams(target_cols=1024))
 #: ``app.pipeline.features.TRANSFERABLE_FEATURES`` for the measurement).
 HDL64E_FUSED = FusedConfig(features=TRANSFERABLE_FEATURES,
                            params=FeatureParams(target_cols=1024))
-#: Q(r) of the HDL-64E from unpaired scenes: the two classes both datasets have (RELLIS grass
-#: and tree, KITTI terrain and vegetation/trunk), 6-40 m (KITTI has few returns of either
-#: class beyond), degree 4.
-KITTI_Q = QFitter(degree=4, classes={"grass": 3, "tree": 4}, r_min=6.0, r_max=40.0)
+def kitti_q_fitter() -> QFitter:
+    """Q(r) of the HDL-64E from unpaired scenes: the two classes both datasets have (RELLIS
+    grass and tree, KITTI terrain and vegetation/trunk), 6-40 m (KITTI has few returns of
+    either class beyond), degree 4."""
+    return QFitter(degree=4, classes={"grass": 3, "tree": 4}, r_min=6.0, r_max=40.0)
 
 
 @dataclass
@@ -182,7 +183,7 @@ def build(data: Path, store_root: Path, *, activate: bool = True) -> dict[str, A
     kq_fit = refit_q({PROFILE_FILE: hdl.model_dump_json(indent=2).encode()}, os_files, q_sets,
                      sources=[f"{OS1_SCAN} (grass, tree) + {s} (terrain, vegetation, trunk)"
                               for s, _ in kitti_files],
-                     take_reference_parts=True, fitter=KITTI_Q, paired=False)
+                     take_reference_parts=True, fitter=kitti_q_fitter(), paired=False)
     kitti_sources = [f"{s} (SemanticKITTI ids mapped to RELLIS-3D)" for s, _ in kitti_files]
     hdl_fit = refit_fused(kq_fit.files, kitti, sources=kitti_sources, cfg=HDL64E_FUSED,
                           ontology="semantickitti")

@@ -1,6 +1,7 @@
 """Fitting the fused classifier: a small network on intensity + geometry features, to ONNX.
 
-Model choice, measured on the RELLIS OS1-64 scan (spatial folds of ``app.fitting.profile_fit``,
+Model choice, measured on the RELLIS OS1-64 scan (the earlier protocol of interleaved sectors,
+``app.fitting.profile_fit.INTERLEAVED``, with the position features of that time,
 1.5° guard band, paper protocol, same features and smoothing): gradient-boosted trees
 (scikit-learn ``HistGradientBoostingClassifier``, 150 iterations x 5 classes, 31 leaves,
 balanced classes) validate at 68.3 mIoU, this network at 70.9 (seeds 0-2: 70.2-71.8). The trees

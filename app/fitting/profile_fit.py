@@ -569,6 +569,12 @@ def fit_reference_version(
                   "intensity_scale": d.features.intensity_scale,
                   "organised": d.features.organised} for d in data],
         "alpha_model": alpha_stats | {
+            "computed_on": {
+                "mae_rad": "in-sample: the eq. 6 targets the network was trained on",
+                "geometric_mae_rad": "in-sample: the same points",
+                "heldout_mae_rad": "held-out blocks: a network fitted on the other blocks",
+                "beats_geometric_alpha_on_class_separation": "held-out blocks",
+            },
             "heldout_mae_rad": a.get("heldout_alpha_mae_rad"),
             "beats_geometric_alpha_on_class_separation": bool(
                 a["paper_protocol"]["miou"] > g["paper_protocol"]["miou"]
@@ -576,7 +582,7 @@ def fit_reference_version(
             "separation_measure": "held-out-block mIoU (paper protocol) of the mode table "
             "with the alpha network vs with geometric alpha = arccos|n.l|",
         },
-        "mode_table": table.to_dict(),
+        "mode_table": table.to_dict() | {"computed_on": "fitted on every labelled point"},
         "fused_model": fused_entry,
         "classifier_selection": selection,
         "min_confidence_selection": confidence,
@@ -743,6 +749,30 @@ def _base_fused_config(base: Segmenter) -> FusedConfig:
         return FusedConfig()
 
 
+def fit_q(
+    reference: SensorProfile, profile: SensorProfile,
+    sets: Sequence[tuple[Scan, np.ndarray, Scan, np.ndarray]], fitter: QFitter,
+) -> QFitter:
+    """``fitter`` fitted on (reference scan, labels, scan of ``profile``, labels) sets: raw
+    intensity of both sensors (no Q yet), labels as RELLIS-3D ids. Returns the fitter."""
+    ref_seg = Segmenter(reference, GeometricAlpha(), None)
+    vel_seg = Segmenter(profile, GeometricAlpha(), None)
+    for i, (os_scan, os_labels, vel_scan, vel_labels) in enumerate(sets):
+        for what, scan, lab in (("ouster", os_scan, os_labels), ("velodyne", vel_scan, vel_labels)):
+            if np.asarray(lab).shape != (len(scan),):
+                raise InvalidParameter(
+                    f"{what}_labels of set {i + 1} have {np.asarray(lab).size} entries but the "
+                    f"{what} scan has {len(scan)} points"
+                )
+        fo = ref_seg.features(os_scan, geometric_alpha=True)
+        fv = vel_seg.features(vel_scan, geometric_alpha=True)
+        fitter.update(
+            np.where(fo.valid, fo.intensity, np.nan), fo.rng, semantic_ids(os_labels),
+            np.where(fv.valid, fv.intensity, np.nan), fv.rng, semantic_ids(vel_labels),
+        )
+    return fitter.fit()
+
+
 def refit_q(
     base_files: dict[str, bytes],
     reference_files: dict[str, bytes],
@@ -763,22 +793,8 @@ def refit_q(
     """
     base_profile = SensorProfile.model_validate_json(base_files[PROFILE_FILE])
     ref = Segmenter.from_files(reference_files)
-    fitter = fitter if fitter is not None else QFitter()
-    vel_seg = Segmenter(base_profile, GeometricAlpha(), None)
-    for i, (os_scan, os_labels, vel_scan, vel_labels) in enumerate(sets):
-        for what, scan, lab in (("ouster", os_scan, os_labels), ("velodyne", vel_scan, vel_labels)):
-            if np.asarray(lab).shape != (len(scan),):
-                raise InvalidParameter(
-                    f"{what}_labels of set {i + 1} have {np.asarray(lab).size} entries but the "
-                    f"{what} scan has {len(scan)} points"
-                )
-        fo = ref.features(os_scan)
-        fv = vel_seg.features(vel_scan)  # no Q yet: raw Velodyne 8-bit values
-        fitter.update(
-            np.where(fo.valid, fo.intensity, np.nan), fo.rng, semantic_ids(os_labels),
-            np.where(fv.valid, fv.intensity, np.nan), fv.rng, semantic_ids(vel_labels),
-        )
-    fitter.fit()
+    fitter = fit_q(ref.profile, base_profile, sets,
+                   fitter if fitter is not None else QFitter())
     q = fitter.q_
     files = dict(base_files)
     files.pop("checksums.json", None)
@@ -792,7 +808,11 @@ def refit_q(
         "reference_profile": ref.profile.name,
         "reference_version": ref.version,
         "data": list(sources) or [f"set {i + 1}" for i in range(len(sets))],
-        "q": q.model_dump() | {"fit": fitter.report_, "paired_scenes": paired},
+        "q": q.model_dump() | {
+            "fit": fitter.report_, "paired_scenes": paired,
+            "computed_on": "in-sample: the polynomial's residuals on the per-class, per-bin "
+            "ratios it was fitted to",
+        },
     }
     seg = Segmenter.from_files(files)
     report["in_sample_consistency"] = velodyne_scores(seg, [(s[2], s[3]) for s in sets])

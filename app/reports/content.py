@@ -87,7 +87,7 @@ class VersionContent:
         return "none"
 
     def scores(self) -> list[Score]:
-        """Validation rows of every model in ``report["validation"]`` (both protocols)."""
+        """Validation rows of every model in ``report["validation"]`` (every protocol)."""
         val = self.report.get("validation")
         if not isinstance(val, dict):
             return []
@@ -97,7 +97,7 @@ class VersionContent:
         entries += [(k, v) for k, v in val.items() if isinstance(v, dict) and _is_scored(v)]
         out = []
         for model, entry in entries:
-            for protocol in ("paper_protocol", "all_ranges"):
+            for protocol in PROTOCOL_KEYS:
                 s = entry.get(protocol)
                 if isinstance(s, dict) and isinstance(s.get("iou"), dict):
                     out.append(Score(model, protocol, {str(k): _num(v) for k, v in
@@ -132,14 +132,18 @@ class VersionContent:
         return out
 
 
+#: The protocol keys of a validation entry (``app.fitting.protocols.ProtocolScorers``), in the
+#: order the report lists them.
+PROTOCOL_KEYS: tuple[str, ...] = ("paper_protocol", "all_ranges", "all_labelled", "semantickitti")
+
+
 def as_dict(v: Any) -> dict[str, Any]:
     """``v`` when it is a dict, else an empty one (report parts are optional)."""
     return v if isinstance(v, dict) else {}
 
 
 def _is_scored(d: dict[str, Any]) -> bool:
-    return any(isinstance(d.get(p), dict) and "iou" in d[p] for p in ("paper_protocol",
-                                                                      "all_ranges"))
+    return any(isinstance(d.get(p), dict) and "iou" in d[p] for p in PROTOCOL_KEYS)
 
 
 def _num(v: Any) -> float | None:

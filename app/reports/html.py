@@ -136,7 +136,7 @@ def _alpha_section(c: VersionContent) -> str:
             "training_points": "training points (eq. 6 ground truth)",
             "mae_rad": "α model MAE on its training points (rad)",
             "geometric_mae_rad": "geometric α MAE on the same points (rad)",
-            "heldout_mae_rad": "α model MAE on held-out sectors (rad)",
+            "heldout_mae_rad": "α model MAE on held-out blocks (rad)",
             "beats_geometric_alpha_on_class_separation": "α model beats geometric α on "
             "class separation",
         }
@@ -186,7 +186,7 @@ def _validation_section(c: VersionContent) -> str:
     val = c.report.get("validation") or {}
     notes = []
     if isinstance(val, dict):
-        for k in ("method", "note"):
+        for k in ("computed_on", "method", "note"):
             if isinstance(val.get(k), str):
                 notes.append(_e(val[k]))
         proto = val.get("protocol")

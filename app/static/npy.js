@@ -1,6 +1,6 @@
 // Minimal reader of NumPy .npy files holding a 1-D structured array of little-endian 4-byte
 // fields (what POST /segment?xyz=true answers with Accept: application/x-npy): label <u4,
-// reflectivity <f4, alpha <f4, x <f4, y <f4, z <f4).
+// reflectivity <f4, alpha <f4, confidence <f4, x <f4, y <f4, z <f4).
 //
 // parseNpy(arrayBuffer) -> { n, fields: { name: Uint32Array | Float32Array } }: one
 // contiguous typed array per field (copied out of the interleaved records once).

@@ -6,13 +6,21 @@ import numpy as np
 import pytest
 
 from app.errors import InvalidParameter
+from app.fitting.transfer import load_rigid_transform, transfer_labels
 from app.pipeline.alpha import GeometricAlpha
 from app.pipeline.classify import ModeClassifier, ModeTable
 from app.pipeline.segmenter import Segmenter
 from app.profiles import PAPER_CLASSES, EgoBox, QModel, builtin_profiles
 from app.scan import Scan
 from app.store import ModelStore
-from tests.conftest import RELLIS_OS1_LABELS, RELLIS_OS1_SCAN, RELLIS_VLP_SCAN, REPO, require
+from tests.conftest import (
+    RELLIS_OS1_LABELS,
+    RELLIS_OS1_SCAN,
+    RELLIS_VEL2OS1,
+    RELLIS_VLP_SCAN,
+    REPO,
+    require,
+)
 from tests.simulator import SimulatedScan, default_scene, simulate, unorganised
 
 GAIN = 4.0e4  # raw counts at 1 m for rho = 1: puts intensities in the hundreds at 5-20 m
@@ -195,3 +203,23 @@ def test_the_shipped_velodyne_ego_box_is_the_structure_around_the_sensor() -> No
     near = np.flatnonzero(rng < 2.1)
     assert near.size == 8853 and np.isin(near, inside).all() and inside.size == 8860
     assert rng[inside].max() < 2.25  # nothing of the scene farther out is silenced
+
+
+@pytest.mark.data
+def test_the_velodyne_ego_box_silences_only_what_the_ouster_ground_truth_calls_void() -> None:
+    """An independent check of the VLP-32C box (derived from the VLP scan's geometry alone):
+    the OS1-64 ground truth of the same scene, carried over by the sensors' rigid transform,
+    labels none of the returns inside it — while 51 labelled returns lie within 3 m outside."""
+    require(RELLIS_VLP_SCAN, RELLIS_OS1_SCAN, RELLIS_OS1_LABELS, RELLIS_VEL2OS1)
+    box = builtin_profiles()["velodyne-vlp32c"].ego_box
+    assert box is not None
+    vel = np.fromfile(RELLIS_VLP_SCAN, "<f4").reshape(-1, 4)[:, :3]
+    os1 = np.fromfile(RELLIS_OS1_SCAN, "<f4").reshape(-1, 4)[:, :3]
+    truth = np.fromfile(RELLIS_OS1_LABELS, "<u4") & 0xFFFF
+    rotation, translation = load_rigid_transform(RELLIS_VEL2OS1)
+    carried = transfer_labels(os1, truth, vel, rotation, translation, max_distance_m=0.5)
+    rng = np.linalg.norm(vel, axis=1).astype(np.float32)
+    inside = np.zeros(len(vel), dtype=bool)
+    inside[box.contains(vel, rng)] = True
+    assert inside.sum() == 8860 and not carried[inside].any()
+    assert int(((carried != 0) & ~inside & (rng < 3.0)).sum()) == 51

@@ -1,0 +1,129 @@
+"""``make feature-audit``: every candidate feature set of the fused model on the transfer protocols.
+
+    python -m app.fitting.feature_audit --data ../shared/data --out bench/feature_audit.json
+
+How ``app.pipeline.features.DEFAULT_FEATURES`` and ``TRANSFERABLE_FEATURES`` were chosen. For
+each set, with the shipped fused configuration otherwise:
+
+* ``os1_blocks``: held-out blocks of RELLIS-3D ``os1/000001`` (paper and all-labelled mIoU);
+* ``kitti_blocks``: held-out blocks of SemanticKITTI ``seq00`` frames 0-2 (SemanticKITTI groups);
+* ``kitti_to_os1``: a model fitted on the three KITTI frames, run on the OS1 scan (another
+  recording and sensor; paper protocol);
+* ``os1_to_kitti``: the reverse (SemanticKITTI groups).
+
+Selection rule (applied by hand when the defaults were set, recorded here): the set with the
+best OS1 blocks that does not lose on ``kitti_to_os1``; for the HDL-64E the best KITTI blocks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.datasets import semantickitti
+from app.errors import LidarSegError
+from app.fitting.build_store import KITTI_FRAMES, OS1_LABELS, OS1_SCAN, kitti_q_fitter, load_pairs
+from app.fitting.fused_train import FusedConfig, fit_fused
+from app.fitting.profile_fit import (
+    LabelledScan,
+    _fused_labels,
+    _rows,
+    fit_q,
+    point_features,
+    prepare,
+    validate_folds,
+)
+from app.fitting.protocols import ProtocolScorers
+from app.formats import semantic_ids
+from app.pipeline.features import (
+    DEFAULT_FEATURES,
+    FEATURE_NAMES,
+    POSITION_FEATURES,
+    TRANSFERABLE_FEATURES,
+    FeatureParams,
+)
+from app.profiles import builtin_profiles
+
+#: The candidate sets: name -> feature names.
+FEATURE_SETS: dict[str, tuple[str, ...]] = {
+    "default": DEFAULT_FEATURES,
+    "default+position": (*DEFAULT_FEATURES, *POSITION_FEATURES),
+    "catalogue": FEATURE_NAMES,
+    "catalogue-position (transferable)": TRANSFERABLE_FEATURES,
+}
+
+
+def _cross(model_cfg: FusedConfig, train: Sequence[LabelledScan],
+           test: Sequence[LabelledScan], near_range_m: float) -> dict[str, Any]:
+    """Fit on every labelled point of ``train``, score on ``test`` (features of the test
+    scans computed with the model's own parameters, as a shipped model would)."""
+    everything = [np.ones(len(d.scan), dtype=bool) for d in train]
+    model = fit_fused(_rows(point_features(train, model_cfg), train, everything, model_cfg),
+                      model_cfg)
+    scorer = ProtocolScorers(near_range_m, any(d.truth is not None for d in test))
+    for group, d in zip(point_features(test, model_cfg), test, strict=True):
+        labels, _ = _fused_labels(model, group[0], model_cfg.smoothing)
+        scorer.add(d.labels, labels, d.features.rng, truth=d.truth)
+    return {k: {"miou": v["miou"], "iou": v["iou"]} for k, v in scorer.result().items()}
+
+
+def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS)) -> dict[str, Any]:
+    """The four protocols for every named feature set (see the module docstring)."""
+    profiles = builtin_profiles()
+    ouster, hdl = profiles["ouster-os1-64"], profiles["velodyne-hdl64e"]
+    (os_scan, os_labels), = load_pairs([(str(data / OS1_SCAN), str(data / OS1_LABELS))])
+    kitti = load_pairs([(str(data / f"{f}.bin"), str(data / f"{f}.label")) for f in KITTI_FRAMES])
+    q_sets = [(os_scan, os_labels, s, semantickitti.to_rellis(semantic_ids(lab)))
+              for s, lab in kitti]
+    q = fit_q(ouster, hdl, q_sets, kitti_q_fitter()).q_
+    os_data = prepare(ouster, [(os_scan, os_labels)], [OS1_SCAN])
+    k_data = prepare(hdl, kitti, list(KITTI_FRAMES), q=q, ontology="semantickitti")
+    out: dict[str, Any] = {"computed_on": {
+        "os1_blocks": "held-out blocks of RELLIS-3D os1/000001",
+        "kitti_blocks": "held-out blocks of SemanticKITTI seq00 frames 0-2",
+        "kitti_to_os1": "fitted on SemanticKITTI seq00 frames 0-2, scored on RELLIS os1/000001",
+        "os1_to_kitti": "fitted on RELLIS os1/000001, scored on SemanticKITTI seq00 0-2",
+    }, "sets": {}}
+    for name in sets:
+        names = FEATURE_SETS[name]
+        cfg = FusedConfig(features=names)
+        kcfg = FusedConfig(features=names, params=FeatureParams(target_cols=1024))
+        v_os = validate_folds(os_data, ouster, None, fused=cfg, modes=False)["fused_smoothed"]
+        v_k = validate_folds(k_data, hdl, None, fused=kcfg, modes=False)["fused_smoothed"]
+        out["sets"][name] = {
+            "features": list(names),
+            "os1_blocks": {k: v_os[k]["miou"] for k in ("paper_protocol", "all_labelled")},
+            "kitti_blocks": v_k["semantickitti"]["iou"],
+            "kitti_to_os1": _cross(kcfg, k_data, os_data, ouster.near_range_m)[
+                "paper_protocol"],
+            "os1_to_kitti": _cross(cfg, os_data, k_data, hdl.near_range_m)[
+                "semantickitti"]["iou"],
+        }
+        print(json.dumps({name: out["sets"][name]}, default=float), file=sys.stderr, flush=True)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="../shared/data")
+    p.add_argument("--out", default="bench/feature_audit.json")
+    p.add_argument("--set", action="append", choices=sorted(FEATURE_SETS),
+                   help="audit only these sets (default: all)")
+    args = p.parse_args(argv)
+    try:
+        result = audit(Path(args.data), args.set or tuple(FEATURE_SETS))
+    except LidarSegError as exc:
+        print(f"feature_audit: error: {exc}", file=sys.stderr)
+        return 2
+    Path(args.out).write_text(json.dumps(result, indent=2, default=float) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
