@@ -200,9 +200,14 @@ class SensorProfile(_Frozen):
     layout: BeamLayout | None = None
     #: Unorganised scans without a ``ring`` field are stored laser by laser (SemanticKITTI):
     #: recover each point's ring from the point order (app/sensors/velodyne.py
-    #: ``rings_from_order``, checked against the layout's beam count) and use it for the
-    #: normals' and the fused features' range-image rows.
+    #: ``rings_from_order``, checked against the layout's beam count) and use it (or the
+    #: scan's own ``ring`` field) as the rows of the fused features' projection.
     rings_from_order: bool = False
+    #: Also project the normals onto those recovered rings (range-image normals, about 5x
+    #: less CPU than the KD-tree on a KITTI scan) instead of open3d's KD-tree. Off for the
+    #: HDL-64E: measured on its held-out blocks (build_store) the fused model scored 38.1
+    #: semantickitti mIoU with KD-tree normals against 34.5 with projected ones.
+    normals_from_order_rings: bool = False
 
     @model_validator(mode="after")
     def _check_ranges(self) -> SensorProfile:
@@ -299,7 +304,9 @@ def builtin_profiles() -> dict[str, SensorProfile]:
         # KITTI's published scans hold no returns of the car itself (the nearest return of
         # seq00 frames 0-2 is 1.30 m from the sensor): no box.
         ego_box=None,
-        # KITTI stores each laser's returns in sequence (measured on seq00 frames 0-2).
+        # KITTI stores each laser's returns in sequence (measured on seq00 frames 0-2): the
+        # rings give the features' projection its 64 rows; the normals stay the KD-tree's
+        # (more accurate here, see normals_from_order_rings).
         rings_from_order=True,
     )
     return {p.name: p for p in (ouster, velodyne, hdl64e)}

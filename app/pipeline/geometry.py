@@ -9,9 +9,10 @@ Normal estimators (:func:`estimate_normals` picks one):
 
 * organised scans (a range image, ``Scan.grid`` set): neighbours in the image, no search;
 * unorganised scans of a spinning multi-beam sensor (Velodyne): the points are projected into
-  their range image (beams from the elevation histogram or a ``ring`` field, one column per
-  firing, see :func:`ring_projection`) and the organised estimator runs on it: 5-6x less CPU
-  than the KD-tree, flat concrete 1.6° from level instead of 5.9° (see :func:`estimate_normals`);
+  their range image (beams from the elevation histogram, a ``ring`` field or rings recovered
+  from a laser-major point order, one column per firing, see :func:`ring_projection`) and
+  the organised estimator runs on it: 5-6x less CPU than the KD-tree, flat concrete 1.6°
+  from level instead of 5.9° (see :func:`estimate_normals`);
 * anything else (no beams to be found): open3d ``estimate_normals``, hybrid radius/k search.
 
 Organised estimator, chosen by measurement (``organised_normals(method=...)``):
@@ -858,8 +859,8 @@ _MAX_SHARED_FRACTION = 0.05
 #: The same bound for rings recovered from a laser-major point order
 #: (:func:`app.sensors.velodyne.rings_from_order`), which are one turn per laser by
 #: construction (a merged sweep has twice the wraps and is refused there). SemanticKITTI's
-#: HDL-64E returns are not evenly spaced in azimuth (steps of 0.17-0.19° with one in ~8 a
-#: half step of 0.08-0.09°), so 7.5 % of them share a 0.17° cell on seq00 frame 0, whatever
+#: HDL-64E returns are not evenly spaced in azimuth (steps of 0.17-0.19°, about one in seven
+#: a half step of 0.07-0.10°), so 7.5 % of them share a 0.17° cell on seq00 frame 0, whatever
 #: the column count (2,000-2,250 columns: 6.4-9.1 %); they take the owner's normal (below).
 ORDER_MAX_SHARED_FRACTION = 0.15
 

@@ -76,8 +76,9 @@ class ScanFeatures:
     grid: the range-image layout the normals used (None: unorganised).
     alpha_source: ``"model"`` or ``"geometric"``.
     ring: (N,) ring id per point of an unorganised scan of a ``rings_from_order`` profile
-        (the scan's own ``ring`` field, else rings recovered from its point order), used by
-        the normals and the fused features' projection rows; None otherwise.
+        (the scan's own ``ring`` field, else rings recovered from its point order): the rows
+        of the fused features' projection (and of the normals' with
+        ``normals_from_order_rings``); None otherwise.
     """
 
     intensity: F32
@@ -260,15 +261,15 @@ class Segmenter:
         ring, from_order = self._rings(scan)
         if from_order:
             clock.lap("rings")
-        if ring is None:
-            normals, normal_ok = estimate_normals(scan, rng, valid, p.normals, shifts)
-        else:
+        if from_order and p.normals_from_order_rings:
             normals, normal_ok = estimate_normals(
                 scan, rng, valid, p.normals, shifts, ring=ring,
                 # Rings from the order are one turn per laser: cells shared within a ring
                 # are the sensor's uneven azimuth steps, not merged sweeps (see geometry).
-                **({"max_shared": ORDER_MAX_SHARED_FRACTION} if from_order else {}),
+                max_shared=ORDER_MAX_SHARED_FRACTION,
             )
+        else:  # a scan's own ring field is read by estimate_normals itself, as always
+            normals, normal_ok = estimate_normals(scan, rng, valid, p.normals, shifts)
         clock.lap("normals")
 
         selected = valid & normal_ok & (rng > p.near_range_m)

@@ -16,7 +16,12 @@ from app.pipeline.features import (
     compute_features,
     make_neighbourhood,
 )
-from app.pipeline.geometry import ORDER_MAX_SHARED_FRACTION, ranges, ring_projection
+from app.pipeline.geometry import (
+    ORDER_MAX_SHARED_FRACTION,
+    projected_normals,
+    ranges,
+    ring_projection,
+)
 from app.pipeline.segmenter import Segmenter
 from app.profiles import builtin_profiles
 from app.scan import Scan
@@ -90,14 +95,25 @@ def test_the_hdl64e_segmenter_uses_the_rings_of_a_kitti_scan() -> None:
     require(KITTI0)
     scan = _kitti(KITTI0)
     prof = builtin_profiles()["velodyne-hdl64e"]
-    assert prof.rings_from_order
+    assert prof.rings_from_order and not prof.normals_from_order_rings
     feats = Segmenter(prof, GeometricAlpha(), None).features(scan, geometric_alpha=True)
     assert feats.ring is not None and int(feats.ring.max()) == 63
     assert "rings" in feats.timing_ms
-    # projected normals, not the KD-tree's: measured 96.8 % of the valid returns with one
-    assert feats.normal_ok[feats.valid].mean() > 0.95
     pf = compute_features(scan.xyz, feats, None, FeatureParams())
     assert pf.neighbourhood.lay.h == 64  # type: ignore[attr-defined]
+    # the normals stay the KD-tree's (measured: 99.6 % of the valid returns get one) unless
+    # the profile projects them onto the rings too (96.8 %)
+    kd_share = feats.normal_ok[feats.valid].mean()
+    assert kd_share > 0.99
+    proj = prof.model_copy(update={"normals_from_order_rings": True})
+    fp = Segmenter(proj, GeometricAlpha(), None).features(scan, geometric_alpha=True)
+    assert 0.95 < fp.normal_ok[fp.valid].mean() < kd_share
+    rng = ranges(scan.xyz)
+    valid = (rng > prof.min_range_m) & (rng < prof.max_range_m)
+    want = projected_normals(scan.xyz, rng, valid, prof.normals.max_range_jump,
+                             ring=feats.ring, max_shared=ORDER_MAX_SHARED_FRACTION)
+    assert want is not None
+    np.testing.assert_array_equal(fp.normal_ok, want[1] & fp.valid)
     # a scan's own ring field wins over the order
     own = feats.ring.astype(np.float32)
     scan2 = Scan(scan.xyz, scan.intensity, None, {"ring": own})
