@@ -203,10 +203,12 @@ class SensorProfile(_Frozen):
     #: ``rings_from_order``, checked against the layout's beam count) and use it (or the
     #: scan's own ``ring`` field) as the rows of the fused features' projection.
     rings_from_order: bool = False
-    #: Also project the normals onto those recovered rings (range-image normals, about 5x
-    #: less CPU than the KD-tree on a KITTI scan) instead of open3d's KD-tree. Off for the
-    #: HDL-64E: measured on its held-out blocks (build_store) the fused model scored 38.1
-    #: semantickitti mIoU with KD-tree normals against 34.5 with projected ones.
+    #: Also project the normals onto those recovered rings (range-image normals: 22-26 ms of
+    #: CPU per SemanticKITTI scan against 97-106 ms for open3d's KD-tree, one thread, plus
+    #: 5-10 ms for the rings) instead of using the KD-tree. Off for the HDL-64E: on its
+    #: held-out blocks (build_store) the fused model scored 38.1 semantickitti mIoU with
+    #: KD-tree normals against 34.5 with projected ones (which also leave 3.2 % of the valid
+    #: returns without a normal, against 0.4 %).
     normals_from_order_rings: bool = False
 
     @model_validator(mode="after")

@@ -187,8 +187,8 @@ def rings_from_order(
 
     The rings are numbered by elevation, 0 = lowest beam, as the ROS velodyne driver numbers
     its ``ring`` field, so they can stand in for it (``Scan.extra["ring"]``). Pure numpy,
-    O(N): elementwise passes, one cumulative sum, bincounts, no sort (about 3 ms for a
-    124k-point KITTI scan on one core).
+    O(N): elementwise passes, one cumulative sum, bincounts, no sort (5-10 ms of CPU per
+    124k-point KITTI scan, measured on a busy 2-core machine).
 
     Args:
         xyz: (N, 3) float32 metres, sensor frame, in the scan's stored order. Points without
