@@ -225,6 +225,7 @@ def _segment_many(seg: _Segmenter, files: Sequence[Path], out: Path, concurrency
     failed: list[dict[str, str]] = []
     points = 0
     worst = 0
+    finished = 0  # counted here, not read off the bar: a disabled tqdm (TQDM_DISABLE) counts 0
 
     def one(path: Path) -> tuple[int, dict[str, int]]:
         labels = seg.labels(path)
@@ -267,6 +268,7 @@ def _segment_many(seg: _Segmenter, files: Sequence[Path], out: Path, concurrency
                         f"{type(exc).__name__}: {exc}")
                     failed.append({"file": path.name, "error": msg})
                     _bar_write(bar, f"lidarseg: error: {path.name}: {msg}")
+                finished += 1
                 bar.update(1)
                 elapsed = max(time.perf_counter() - t0, 1e-9)
                 bar.set_postfix_str(f"{points / elapsed / 1e6:.2f} Mpts/s, {len(failed)} failed",
@@ -274,8 +276,8 @@ def _segment_many(seg: _Segmenter, files: Sequence[Path], out: Path, concurrency
             refill()
     bar.close()
     elapsed = time.perf_counter() - t0
-    done_n = bar.n - len(failed)
-    skipped = len(files) - bar.n
+    done_n = finished - len(failed)
+    skipped = len(files) - finished
     print(
         f"segmented {done_n} of {len(files)} scans ({points:,} points) in {elapsed:.1f} s: "
         f"{done_n / elapsed if elapsed > 0 else 0:.1f} scans/s; {len(failed)} failed"

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import app.cli as cli
 from app.cli import main
 from app.formats import read_labels, write_labels, write_scan
 from tests.api.helpers import build_store
@@ -71,6 +72,29 @@ def test_segment_folder_with_progress_and_summary(
     assert sorted(p.name for p in out.iterdir()) == ["s0.label", "s1.label", "s2.label"]
     summary = json.loads(capsys.readouterr().err.strip().splitlines()[-1])
     assert summary["files"] == 3
+
+
+def test_a_folder_run_counts_its_scans_with_the_progress_bar_disabled(
+    store: Path, scan_files: tuple[Path, Path], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``TQDM_DISABLE=1`` (read by tqdm when it is first imported) gives bars that count
+    nothing: the run must still count every scan, exit 0 and report none as not tried."""
+    from tqdm import tqdm
+
+    monkeypatch.setattr(cli, "_bar", lambda total, desc, *, unit: tqdm(total=total,
+                                                                      disable=True))
+    scan, _ = scan_files
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for i in range(3):
+        (folder / f"s{i}.bin").write_bytes(scan.read_bytes())
+    out = tmp_path / "labels"
+    assert main(["segment", str(folder), "--out", str(out), "--store", str(store)]) == 0
+    err = capsys.readouterr().err
+    summary = json.loads(err.strip().splitlines()[-1])
+    assert (summary["labelled"], summary["failed"], summary["skipped"]) == (3, 0, 0)
+    assert "segmented 3 of 3 scans" in err and "not tried" not in err
 
 
 def test_eval_json_on_the_simulated_scene(

@@ -52,10 +52,9 @@ def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]
 
 @pytest.mark.parametrize(("name", "meta", "scans", "h", "w"), RECORDINGS)
 def test_every_recording_segments(
-    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, store: Path,
+    capsys: pytest.CaptureFixture[str], store: Path,
     tmp_path: Path, name: str, meta: str | None, scans: int, h: int, w: int,
 ) -> None:
-    monkeypatch.setenv("TQDM_DISABLE", "1")
     require(REC / name)
     source = REC / (meta or name)  # an .osf / bag carries its own metadata
     code, _, err = _run(capsys, "profiles", "create", "new-sensor", "--from", "ouster-os1-64",
@@ -82,7 +81,6 @@ def test_every_recording_segments(
 
 
 def test_os1_128_registered_over_http_then_its_pcap(capsys: pytest.CaptureFixture[str],
-                                                    monkeypatch: pytest.MonkeyPatch,
                                                     store: Path, tmp_path: Path) -> None:
     """POST /profiles from the OS1-128 metadata, then the OS1-128 pcap picks that profile."""
     from fastapi.testclient import TestClient
@@ -91,7 +89,6 @@ def test_os1_128_registered_over_http_then_its_pcap(capsys: pytest.CaptureFixtur
     from tests.api.helpers import TOKEN, make_settings
 
     require(OS1_128_META)
-    monkeypatch.setenv("TQDM_DISABLE", "1")
     body = {"name": "os1-128-lab", "from": "ouster-os1-64",
             "ouster_metadata": json.loads(OS1_128_META.read_text())}
     auth = {"Authorization": f"Bearer {TOKEN}"}
@@ -162,11 +159,10 @@ def _pointcloud_bag(path: Path, scans: list[Scan]) -> None:
 
 
 @pytest.mark.parametrize("suffix", [".bag", "_ros2"])
-def test_pointcloud2_bags(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+def test_pointcloud2_bags(capsys: pytest.CaptureFixture[str],
                           store: Path, tmp_path: Path, suffix: str) -> None:
     """PointCloud2 bags of the real VLP-32C scan: routed, one label per point, --write-bag."""
     require(RELLIS_VLP_SCAN)
-    monkeypatch.setenv("TQDM_DISABLE", "1")
     a = np.fromfile(RELLIS_VLP_SCAN, dtype="<f4").reshape(-1, 4)
     scan = Scan(a[:, :3], a[:, 3])
     half = Scan(a[::2, :3], a[::2, 3])
