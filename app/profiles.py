@@ -303,9 +303,10 @@ def builtin_profiles() -> dict[str, SensorProfile]:
         grids=(),
         normals=NormalParams(max_range_jump=0.25, radius_m=0.8, max_nn=16),
         reference_profile="ouster-os1-64",
-        # KITTI's published scans hold no returns of the car itself (the nearest return of
-        # seq00 frames 0-2 is 1.30 m from the sensor): no box.
-        ego_box=None,
+        # The KITTI car's roof under the sensor: the box (5 cm margin) around the returns of
+        # seq00 frames 0-2 within 2.5 m of the sensor (32, 37, 37 of them, all unlabelled,
+        # 1.30-2.26 m away; the next return is 2.67 m away).
+        ego_box=EgoBox(x=(-1.55, 1.72), y=(-1.54, 1.5), z=(-0.88, -0.45)),
         # KITTI stores each laser's returns in sequence (measured on seq00 frames 0-2): the
         # rings give the features' projection its 64 rows; the normals stay the KD-tree's
         # (more accurate here, see normals_from_order_rings).

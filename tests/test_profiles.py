@@ -7,6 +7,7 @@ import pytest
 from pydantic import ValidationError
 
 from app.profiles import EgoBox, SensorProfile, builtin_profiles
+from tests.conftest import DATA_DIR, require
 
 
 def test_ego_box_parses_and_validates() -> None:
@@ -49,3 +50,19 @@ def test_builtin_profiles_carry_their_vehicle_box_and_round_trip() -> None:
     d = builtin_profiles()["ouster-os1-64"].model_dump()
     del d["ego_box"]
     assert SensorProfile.model_validate(d).ego_box is None
+
+
+@pytest.mark.data
+def test_the_hdl64e_box_holds_the_kitti_cars_own_returns_and_nothing_labelled() -> None:
+    frames = [DATA_DIR / "semantickitti" / "seq00" / f"00000{i}" for i in range(3)]
+    require(*(f.with_suffix(".bin") for f in frames), *(f.with_suffix(".label") for f in frames))
+    box = builtin_profiles()["velodyne-hdl64e"].ego_box
+    assert box is not None
+    for f, expected in zip(frames, (32, 37, 37), strict=True):
+        xyz = np.fromfile(f.with_suffix(".bin"), "<f4").reshape(-1, 4)[:, :3].copy()
+        labels = np.fromfile(f.with_suffix(".label"), "<u4") & 0xFFFF
+        rng = np.linalg.norm(xyz, axis=1).astype(np.float32)
+        inside = box.contains(xyz, rng)
+        # exactly the returns within 2.5 m (the roof under the sensor), none of them labelled
+        assert inside.size == expected == int((rng < 2.5).sum())
+        assert not labels[inside].any()

@@ -127,18 +127,18 @@ POSITION_FEATURES: tuple[str, ...] = ("sqrt_range", "height_above_sensor_ground"
 
 #: The default feature set of a fused model: the catalogue without the position features, the
 #: covariance shape features, ``win_range_std`` and ``win_normal_coherence``. Chosen on the
-#: protocols that measure transfer (``make model-store``, 8 held-out 45° blocks with a 3° guard,
-#: every labelled class learned, smoothed, paper-protocol mIoU; our experiment driver with 5,000
-#: rows per class): RELLIS OS1 blocks 38.2 (with the position features 36.8; whole catalogue
-#: 37.1, catalogue without position 37.6); fitted on SemanticKITTI and run on the RELLIS scan
-#: 21.0 (4.8 with the position features); fitted on the RELLIS OS1 and run on the VLP-32C scan
-#: 23.1 (22.6).
+#: protocols that measure transfer (``make feature-audit``: 8 held-out 45° blocks with a 3°
+#: guard, every labelled class learned, smoothed, paper-protocol mIoU): RELLIS OS1 blocks 38.42
+#: (with the position features 35.92; whole catalogue 37.37, catalogue without position
+#: 37.81); fitted on SemanticKITTI and run on the RELLIS scan 18.63 (3.30 with the position
+#: features, 3.29 whole catalogue, 13.71 catalogue without position).
 DEFAULT_FEATURES: tuple[str, ...] = tuple(
     n for n in FEATURE_NAMES
     if n not in (*POSITION_FEATURES, *_SHAPE, "win_range_std", "win_normal_coherence")
 )
-#: The whole catalogue without the position features (the HDL-64E's set: on SemanticKITTI's
-#: held-out blocks vegetation 54.5 IoU, terrain 12.6, against 51.2 / 10.2 with the default set).
+#: The whole catalogue without the position features: the HDL-64E's set (same audit, on
+#: SemanticKITTI's held-out blocks: vegetation 58.51 IoU, terrain 13.25; the default set
+#: 54.50 / 12.74; the whole catalogue 53.86 / 18.69 but 3.29 mIoU on the RELLIS scan).
 TRANSFERABLE_FEATURES: tuple[str, ...] = tuple(
     n for n in FEATURE_NAMES if n not in POSITION_FEATURES
 )

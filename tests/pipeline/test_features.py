@@ -8,7 +8,6 @@ import pytest
 from app.errors import BadInput, InvalidParameter
 from app.pipeline.alpha import GeometricAlpha
 from app.pipeline.features import (
-    DEFAULT_FEATURES,
     FEATURE_NAMES,
     PROJECTION_PHASES,
     FeatureParams,
@@ -186,8 +185,8 @@ def test_unorganised_features_agree_with_the_organised_ones(sim: SimulatedScan) 
     ph_u = _physics(un, VELODYNE.model_copy(update={"reference_profile": None}))
     assert ph_u.grid is None
     params = FeatureParams(target_cols=1024, unorganised="knn")  # every point is a row
-    po = compute_features(sim.scan.xyz, ph_o, ph_o.grid, params, DEFAULT_FEATURES)
-    pu = compute_features(un.scan.xyz, ph_u, None, params, DEFAULT_FEATURES)
+    po = compute_features(sim.scan.xyz, ph_o, ph_o.grid, params, FEATURE_NAMES)
+    pu = compute_features(un.scan.xyz, ph_u, None, params, FEATURE_NAMES)
     assert pu.points.size == ph_u.valid.sum()
     # point-wise features are the same numbers; match points by their coordinates
     key_o = {tuple(p): i for i, p in enumerate(sim.scan.xyz[po.points])}

@@ -456,6 +456,7 @@ def assert_same(
     xyz: F32, phys: Any, grid: Grid | None, params: FeatureParams = DEFAULT_PARAMS,
     names: Sequence[str] = DEFAULT_FEATURES, phase: int = 0,
     scores: F32 | None = None, smoothings: Sequence[SmoothingParams] = (SmoothingParams(),),
+    ids: tuple[int, ...] = IDS,
 ) -> PointFeatures:
     """Served features and smoothing = reference, bit for bit; returns the served features."""
     pf = compute_features(xyz, phys, grid, params, names, phase=phase)
@@ -467,8 +468,8 @@ def assert_same(
     np.testing.assert_array_equal(pf.matrix.view(np.uint32), ref.matrix.view(np.uint32))
     sc = fake_scores(pf) if scores is None else scores
     for sm in smoothings:
-        got = smooth_labels(sc, pf, IDS, sm)
-        exp = ref_smooth_labels(sc, ref, IDS, sm)
+        got = smooth_labels(sc, pf, ids, sm)
+        exp = ref_smooth_labels(sc, ref, ids, sm)
         np.testing.assert_array_equal(got, exp)
     return pf
 
@@ -588,9 +589,10 @@ def real_scan_same(scan: Scan, profile: str, organised: bool) -> None:
     logits = clf.model.predict_logits(pf.matrix)
     assert_same(scan.xyz, phys, phys.grid, clf.params, clf.names, scores=logits,
                 smoothings=(clf.smoothing, SmoothingParams(passes=0),
-                            SmoothingParams(passes=2, centre_weight=1.0)))
+                            SmoothingParams(passes=2, centre_weight=1.0)),
+                ids=clf.class_ids)
     # the served classifier (the same code) labels every valid point
-    labels, _ = clf.predict(scan.xyz, phys, phys.grid)
+    labels, _, _ = clf.predict(scan.xyz, phys, phys.grid)
     ref = ref_compute_features(scan.xyz, phys, phys.grid, clf.params, clf.names)
     np.testing.assert_array_equal(
         labels, ref_smooth_labels(logits, ref, clf.class_ids, clf.smoothing)
