@@ -7,7 +7,9 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from app.pipeline.geometry import _grid_sample, _row_medians, grid_is_plausible
+from app.pipeline.geometry import grid_is_plausible
+from app.pipeline.geometry.estimate import _grid_sample
+from app.pipeline.geometry.stagger import _row_medians
 from app.pipeline.kernels.checks import row_elevation_medians
 from app.scan import Grid
 from tests.conftest import RELLIS_OS1_SCAN

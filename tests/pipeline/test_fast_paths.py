@@ -30,13 +30,13 @@ from app.pipeline import segmenter as segmenter_module
 from app.pipeline.alpha import AlphaModel, GeometricAlpha
 from app.pipeline.geometry import (
     PreparedPoints,
-    _smooth_half_cols,
     beam_directions,
     prepare_points,
     ranges,
     ring_projection,
     stagger_shifts,
 )
+from app.pipeline.geometry.organised import _smooth_half_cols
 from app.pipeline.segmenter import PROFILE_FILE, Segmenter
 from app.profiles import NormalParams, SensorProfile
 from app.scan import Scan

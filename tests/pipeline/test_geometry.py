@@ -8,10 +8,8 @@ import numpy as np
 import pytest
 
 from app.errors import BadInput, InvalidParameter
-from app.pipeline import geometry as G
 from app.pipeline.geometry import (
     StaggerCache,
-    _smallest_eigenvector,
     beam_directions,
     cos_incidence,
     estimate_normals,
@@ -25,6 +23,8 @@ from app.pipeline.geometry import (
     take_rows,
     unorganised_normals,
 )
+from app.pipeline.geometry import stagger as stagger_module
+from app.pipeline.geometry.organised import _smallest_eigenvector
 from app.profiles import NormalParams
 from app.scan import Grid, Scan
 from tests.conftest import DATA_DIR, RELLIS_OS1_LABELS, RELLIS_OS1_SCAN, require
@@ -711,13 +711,14 @@ def test_stagger_is_measured_once_and_rechecked(monkeypatch: pytest.MonkeyPatch)
     b = simulate(default_scene(), cols=1024, gain=OUSTER_LIKE_GAIN,
                  beam_azimuth_deg=-2 * stagger)
     calls = []
-    real = G.stagger_shifts
+    real = stagger_module.stagger_shifts
 
     def counting(*args: object) -> np.ndarray:
         calls.append(1)
         return real(*args)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(G, "stagger_shifts", counting)
+    # StaggerCache looks stagger_shifts up in its own module
+    monkeypatch.setattr(stagger_module, "stagger_shifts", counting)
     cache = StaggerCache()
     grid = Grid(64, 1024, "column-major")
     va = np.linalg.norm(a.scan.xyz, axis=1) > 0

@@ -1,0 +1,126 @@
+"""Which normal estimator a scan gets (:func:`estimate_normals`), and whether a claimed grid
+really is the scan's range image (:func:`grid_is_plausible`)."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import numpy.typing as npt
+
+from app.pipeline.geometry.organised import DEFAULT_METHOD, _organised_flat
+from app.pipeline.geometry.points import F32, Bool, Index
+from app.pipeline.geometry.rings import _MAX_SHARED_FRACTION, projected_normals
+from app.pipeline.geometry.stagger import _SAMPLE_COLS
+from app.pipeline.geometry.unorganised import unorganised_normals
+from app.pipeline.kernels import checks as _checks
+from app.profiles import NormalParams
+from app.scan import Grid, Scan
+
+
+def estimate_normals(
+    scan: Scan, rng: F32, valid: Bool, params: NormalParams,
+    shifts: npt.NDArray[np.int64] | None = None, ring: npt.ArrayLike | None = None,
+    max_shared: float = _MAX_SHARED_FRACTION,
+) -> tuple[F32, Bool]:
+    """Normals of a scan in its own point order.
+
+    * organised (``scan.grid`` set, full 360° so columns wrap): range-image neighbours;
+    * unorganised with a ring structure (a spinning multi-beam sensor such as a Velodyne; the
+      beam comes from ``scan.extra["ring"]`` when present, else from the elevations): the
+      same estimator on the projected range image (:func:`projected_normals`);
+    * otherwise (no beams to be found): open3d's KD-tree (:func:`unorganised_normals`).
+
+    Measured on the RELLIS VLP-32C scan (37,334 points), projection against open3d (radius
+    0.8 m, 16 neighbours): 10 ms instead of 63 ms of CPU on one thread; flat concrete (labels
+    transferred from the OS1 scan, > 6 m) median tilt from vertical 1.6° instead of 5.9°,
+    grass 10.1° instead of 14.8°; with the depth gate 0.1, 82 % instead of 99.6 % of the five
+    classes' returns beyond 6 m get a normal (0.25: 93 %, with the same accuracy). On the
+    simulator's VLP-32C-like scans (32 beams, 1800 columns, beam azimuth offsets, shuffled):
+    median error 0.42° / 1.0° instead of 2.9° / 5.0° at 1 / 3 cm range noise, for 93 %
+    instead of 100 % of the points.
+
+    The coordinates of points that are not ``valid`` are never used (they may be anything,
+    NaN included): there is no need to zero them first.
+
+    Args:
+        scan: the points (``scan.xyz`` (N, 3) float32 metres). rng: (N,) float32 metres.
+        valid: (N,) bool, usable returns. params: the profile's normal parameters.
+        shifts: (H,) destagger shifts of an organised scan (e.g. from a :class:`StaggerCache`:
+            0.3 ms to check cached ones against 0.77 ms to measure); None measures them.
+        ring: (N,) beam id per point of an unorganised scan (e.g. recovered from a
+            laser-major point order, :func:`app.sensors.velodyne.rings_from_order`); None:
+            the scan's own ``ring`` field, if any.
+        max_shared: largest share of returns sharing a projected cell (see
+            :func:`ring_projection`; :data:`ORDER_MAX_SHARED_FRACTION` with rings from the
+            point order).
+    Returns:
+        normals: (N, 3) float32 unit, oriented towards the sensor; zeros where not ok.
+        ok: (N,) bool.
+    """
+    if scan.grid is not None:
+        return _organised_flat(
+            scan.xyz, rng, valid, scan.grid, params.max_range_jump, True, DEFAULT_METHOD, shifts
+        )
+    projected = projected_normals(
+        scan.xyz, rng, valid, params.max_range_jump,
+        ring=scan.extra.get("ring") if ring is None else ring, max_shared=max_shared,
+    )
+    if projected is not None:
+        return projected
+    return unorganised_normals(scan.xyz, valid, params.radius_m, params.max_nn)
+
+
+# ---------------------------------------------------------------------------- grid check
+#: A row's elevation spread (median absolute deviation) must stay below this fraction of
+#: the gap to the neighbouring beams (median over rows; the 90th percentile below twice it).
+_SPREAD_FRACTION = 0.25
+
+
+@functools.lru_cache(maxsize=16)
+def _grid_sample(grid: Grid) -> Index:
+    """(rows, S) flat point indices of every (cols // 128)-th column of ``grid``."""
+    stride = max(1, grid.cols // (2 * _SAMPLE_COLS))
+    flat = np.arange(grid.size, dtype=np.intp)
+    out = np.ascontiguousarray(grid.to_image(flat)[:, ::stride])
+    out.setflags(write=False)
+    return out
+
+
+def grid_is_plausible(xyz: F32, grid: Grid) -> bool:
+    """Does this flat point order really form ``grid``'s range image?
+
+    In a real range image every row is one beam: its elevation ``asin(z / R)`` is nearly
+    constant along the row, and the row medians decrease strictly from the top row down.
+    Checked on ~8k sampled points (valid returns only) of rows with at least 4 samples; at
+    least a quarter of the rows must have data. Measured: the spread is < 0.1 of the beam
+    gap on every real Ouster frame here (RELLIS OS1-64, ouster-sdk OS1-64/OS1-32/OS2-128,
+    staggered or not), and 6-5000x the gap for wrong orders; a wrong order with constant rows
+    (e.g. 64x2048 column-major read as 128x1024) breaks the monotonic order instead.
+
+    Args:
+        xyz: (N, 3) float32 metres, no-return points at the origin (NaN tolerated).
+        grid: the claimed layout.
+    Returns:
+        False for a point-count mismatch, too little data, or a non-image order.
+    """
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.shape[0] != grid.size:
+        return False
+    med = np.empty(grid.rows, dtype=np.float64)
+    spread = np.empty(grid.rows, dtype=np.float64)
+    counts = np.empty(grid.rows, dtype=np.int64)
+    # One compiled pass: elevations of the sampled returns, row medians and deviations
+    # (0.43 ms against 0.83 ms of small numpy passes and sorts).
+    _checks.row_elevation_medians(xyz, _grid_sample(grid), med, spread, counts)
+    rows = np.flatnonzero(counts >= 4)
+    if rows.size < max(3, grid.rows // 4):
+        return False
+    m = med[rows]
+    step = np.diff(m) / np.diff(rows)
+    if not np.all(step < 0):
+        return False
+    gap = np.minimum(np.r_[np.inf, -step], np.r_[-step, np.inf])
+    ratio = spread[rows] / gap
+    return bool(
+        np.median(ratio) < _SPREAD_FRACTION and np.percentile(ratio, 90) < 2 * _SPREAD_FRACTION
+    )
