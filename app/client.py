@@ -58,7 +58,8 @@ class SegmentResponse:
 
     labels: (N,) uint32 RELLIS-3D ids in the input's point order (0 = no label).
     features: with ``features=True``, an (N,) structured array with fields ``label`` (u4),
-        ``reflectivity`` (f4, calibrated ρ̂) and ``alpha`` (f4, radians); NaN where not computed.
+        ``reflectivity`` (f4, calibrated ρ̂), ``alpha`` (f4, radians) and ``confidence`` (f4,
+        the fused model's top class probability); NaN where not computed.
     timing_ms: server-side stage timings in milliseconds (from ``Server-Timing``).
     """
 

@@ -37,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from app.errors import BadInput
+from app.errors import InvalidParameter
 
 #: SemanticKITTI raw id -> name (the ids its label files can hold).
 NAMES: dict[int, str] = {
@@ -90,13 +90,13 @@ def unknown_ids(ids: npt.ArrayLike) -> list[int]:
 def to_rellis(ids: npt.ArrayLike) -> npt.NDArray[np.uint32]:
     """RELLIS-3D ids (N,) uint32 of SemanticKITTI semantic ids (N,).
 
-    Raises BadInput naming the ids when some are not SemanticKITTI ids (e.g. a RELLIS label
+    Raises InvalidParameter naming the ids when some are not SemanticKITTI ids (e.g. a RELLIS label
     file passed as SemanticKITTI): a silent 0 would hide the mistake.
     """
     a = np.asarray(ids)
     bad = unknown_ids(a)
     if bad:
-        raise BadInput(
+        raise InvalidParameter(
             f"the labels hold ids {bad[:8]} that are not SemanticKITTI ids; is this label "
             "file in the RELLIS-3D ontology?"
         )

@@ -121,7 +121,7 @@ def prepare(
     a converted profile is fitted on the intensities it serves. ``ontology``: the label files'
     ids, ``"rellis"`` or ``"semantickitti"`` (mapped to RELLIS-3D ids for fitting, see
     :mod:`app.datasets.semantickitti`). Raises InvalidParameter when a label array does not
-    have one entry per point, BadInput when it holds ids outside its ontology.
+    have one entry per point or holds ids outside its ontology.
     """
     seg = Segmenter(profile, GeometricAlpha(), None, q)
     out = []

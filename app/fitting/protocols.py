@@ -35,12 +35,12 @@ FIVE: tuple[int, ...] = tuple(PAPER_CLASSES.values())
 
 
 def check_rellis_ids(gt: npt.ArrayLike) -> None:
-    """BadInput naming the ids of ``gt`` that RELLIS-3D does not define (e.g. a SemanticKITTI
+    """InvalidParameter naming the ids of ``gt`` that RELLIS-3D does not define (e.g. a SemanticKITTI
     label file evaluated without ``--ontology semantickitti``)."""
     u = np.unique(np.asarray(gt))
     bad = [int(i) for i in u if int(i) not in RELLIS_ONTOLOGY]
     if bad:
-        raise BadInput(
+        raise InvalidParameter(
             f"the labels hold ids {bad[:8]} that are not RELLIS-3D ids; for SemanticKITTI "
             "labels use --ontology semantickitti"
         )
@@ -70,11 +70,11 @@ class ProtocolScorer:
         self.confusion = np.zeros((k + 1, k + 1), dtype=np.int64)
 
     def check_labels(self, gt: npt.ArrayLike) -> None:
-        """BadInput when ``gt`` holds ids outside this protocol's ontology."""
+        """InvalidParameter when ``gt`` holds ids outside this protocol's ontology."""
         if self.protocol == "semantickitti":
             bad = sk.unknown_ids(gt)
             if bad:
-                raise BadInput(
+                raise InvalidParameter(
                     f"the labels hold ids {bad[:8]} that are not SemanticKITTI ids; drop "
                     "--ontology semantickitti for RELLIS-3D labels"
                 )

@@ -38,7 +38,8 @@ def test_segment_scan_bytes_and_array(api: LidarSegClient, sim: SimulatedScan) -
     feats = api.segment(sim.scan, sensor=OUSTER, features=True)
     assert feats.features is not None
     np.testing.assert_array_equal(feats.labels, r.labels)
-    assert set(feats.features.dtype.names or ()) == {"label", "reflectivity", "alpha"}
+    assert set(feats.features.dtype.names or ()) == {"label", "reflectivity", "alpha",
+                                                         "confidence"}
 
 
 @pytest.mark.parametrize("ext", [".bin", ".npy", ".ply", ".pcd"])

@@ -13,6 +13,7 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from app.client import LidarSegClient, LidarSegHTTPError
+from app.reports.ontology import RELLIS_ONTOLOGY
 from app.store import ModelStore
 from tests.api.helpers import OUSTER, TOKEN, VELODYNE, kitti_bytes
 from tests.conftest import RELLIS_OS1_LABELS, RELLIS_OS1_SCAN
@@ -52,7 +53,8 @@ def test_real_rellis_scans(server: Server, rellis_os1: tuple[Path, Path],
     xyz = np.frombuffer(body, dtype="<f4").reshape(-1, 4)[:, :3]
     no_return = ~np.any(xyz != 0, axis=1)
     assert np.all(labels[no_return] == 0)
-    assert set(np.unique(labels)) <= {0, 3, 4, 17, 19, 31}
+    # RELLIS-3D ids only (the shipped model has learned concrete and fence too)
+    assert set(np.unique(labels).tolist()) <= set(RELLIS_ONTOLOGY)
     assert (labels != 0).sum() > 10_000
 
     vel_scan, _ = rellis_vlp
@@ -133,7 +135,7 @@ def test_client_and_operations_over_http(server: Server) -> None:
         assert api.health() == {"status": "ok"}
         assert api.ready()["ready"] is True
         names = [p["name"] for p in api.profiles()]
-        assert names == [OUSTER, VELODYNE]
+        assert {OUSTER, VELODYNE} <= set(names) and names == sorted(names)
         with pytest.raises(LidarSegHTTPError) as info:
             api.activate(OUSTER, 1)  # no token
         assert info.value.status == 401

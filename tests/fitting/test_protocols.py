@@ -45,9 +45,9 @@ def test_semantickitti_groups_and_every_range() -> None:
 
 
 def test_labels_of_the_wrong_ontology_are_refused() -> None:
-    with pytest.raises(BadInput, match="SemanticKITTI"):
+    with pytest.raises(InvalidParameter, match="SemanticKITTI"):
         ProtocolScorer("paper").check_labels(np.array([40, 48, 50], dtype=np.uint32))
-    with pytest.raises(BadInput, match="not SemanticKITTI ids"):
+    with pytest.raises(InvalidParameter, match="not SemanticKITTI ids"):
         ProtocolScorer("semantickitti").check_labels(np.array([3, 19, 31], dtype=np.uint32))
     with pytest.raises(InvalidParameter):
         ProtocolScorer("kitti")

@@ -491,7 +491,7 @@ def test_labels_with_no_fitted_class(module_client: TestClient, module_store: Pa
         "all void": (np.zeros_like(lab), "grass"),
         "only grass": (np.where(lab == 3, 3, 0), "tree"),
         "three persons": (few_persons, "person"),
-        "ids outside the paper's classes": (np.full_like(lab, 99), "grass"),
+        "ids outside the paper's classes": (np.full_like(lab, 23), "grass"),
         "labels only on no-return points": (np.where(sim_fit.hit, 0, 3), "grass"),
     }
     for name, (values, word) in cases.items():
@@ -501,6 +501,10 @@ def test_labels_with_no_fitted_class(module_client: TestClient, module_store: Pa
                                       files=_pair(scan, _labels(values)), headers=ADMIN)
             msg = refused(module_client, module_store, digest, resp, 422, contains=word)
             assert "needed" in msg, name
+    # ids RELLIS-3D does not define (e.g. a SemanticKITTI file): refused, naming them
+    resp = module_client.post("/calibrate/modes", params={"sensor": OUSTER},
+                              files=_pair(scan, _labels(np.full_like(lab, 99))), headers=ADMIN)
+    refused(module_client, module_store, digest, resp, 422, contains="not RELLIS-3D ids")
 
 
 def test_malformed_parts(module_client: TestClient, module_store: Path, digest: str,

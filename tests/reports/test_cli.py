@@ -107,7 +107,7 @@ def test_fit_over_a_folder_with_progress_summary_and_report(
     assert not progress_lines(err, "report")
     assert f"fitting the {OUSTER} mode table on 3 scans ({3 * N_POINTS:,} points)" in err
     assert re.search(rf"published {OUSTER} version 2 \(not active\) from 3 scans in [0-9.]+ s; "
-                     r"validation \(paper protocol\): alpha_model mIoU [0-9.]+", err)
+                     r"held-out blocks \(paper protocol\): alpha_model mIoU [0-9.]+", err)
     page = (report / "index.html").read_text()
     assert "recorded in report.json at fit time" in page
     pngs = sorted(report.glob("*.png"))
