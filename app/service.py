@@ -7,7 +7,7 @@ nothing here knows about FastAPI.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -292,14 +292,18 @@ class LidarSegService:
     def create_profile(
         self, name: str, base: str, *, ouster_metadata: Any = None,
         velodyne_calibration: str | bytes | None = None,
+        pairs: Sequence[tuple[Scan, Labels, Scan, Labels]] = (),
     ) -> dict[str, Any]:
         """Register a new sensor: version 1 (active) of profile ``name`` from ``base``'s models.
 
         Exactly one of ``ouster_metadata`` (the sensor's metadata JSON: text, bytes or the
         parsed object, read by ouster-sdk) and ``velodyne_calibration`` (the ROS driver's YAML
-        text) describes the sensor (:mod:`app.sensors.onboarding`). Raises Conflict (409) for
-        an existing name, InvalidParameter (422) for bad metadata, a bad name or base; the
-        store is unchanged then.
+        text) describes the sensor (:mod:`app.sensors.onboarding`). ``pairs``: labelled
+        (reference scan, labels, new sensor's scan, labels) sets of the same scenes, the
+        reference being ``base``'s reference profile (or ``base``); Q(r) is fitted on them
+        instead of the default. Raises Conflict (409) for an existing name, InvalidParameter
+        (422) for bad metadata, a bad name or base, or pairs that give no fit; the store is
+        unchanged then.
         """
         from app.sensors.onboarding import CALIBRATION_FILE, METADATA_FILE, build_profile_files
         from app.store import PROFILE_NAME
@@ -343,8 +347,14 @@ class LidarSegService:
             raw = (velodyne_calibration if isinstance(velodyne_calibration, bytes)
                    else velodyne_calibration.encode())
             source = (CALIBRATION_FILE, raw)
+        reference = None
+        if pairs:
+            ref_name = (SensorProfile.model_validate_json(base_files[PROFILE_FILE])
+                        .reference_profile or base)
+            reference = SensorProfile.model_validate_json(
+                self._base_files(ref_name)[PROFILE_FILE])
         files, report = build_profile_files(name, base, base_version, base_files, layout,
-                                            source_file=source)
+                                            source_file=source, pairs=pairs, reference=reference)
         version = self.store.publish(name, files, activate=True, new_profile=True)
         self.registry.refresh()
         return {"sensor": name, "version": version, "active": True, "from": base,

@@ -11,9 +11,10 @@ metadata (beam count and elevations, as routing compares them); a recording with
 (PointCloud2) is routed scan by scan from its structure. No match: exit 2 saying how to
 register the sensor.
 
-``lidarseg profiles create NAME --from BASE (--ouster-metadata F | --velodyne-calibration F)``
-registers a sensor (:meth:`app.service.LidarSegService.create_profile`); ``F`` for Ouster may
-also be a ``.osf`` or a bag, whose embedded metadata is used.
+``lidarseg profiles create NAME --from BASE (--ouster-metadata F | --velodyne-calibration F)
+[--pair REF_SCAN REF_LABELS NEW_SCAN NEW_LABELS]...`` registers a sensor
+(:meth:`app.service.LidarSegService.create_profile`); ``F`` for Ouster may also be a ``.osf``
+or a bag, whose embedded metadata is used; with ``--pair`` its Q(r) is fitted on the pairs.
 """
 
 from __future__ import annotations
@@ -211,14 +212,23 @@ def cmd_profiles(args: argparse.Namespace) -> int:
     src = Path(args.ouster_metadata or args.velodyne_calibration)
     if not src.is_file():
         raise BadInput(f"no such file: {src}")
+    pairs = []
+    if args.pair:
+        from app.fitting.build_store import load_q_sets
+
+        # Read (and label counts checked) before anything is registered.
+        pairs = load_q_sets(*(list(col) for col in zip(*args.pair, strict=True)))
     if args.ouster_metadata:
-        result = svc.create_profile(args.name, args.base, ouster_metadata=_metadata_from(src))
+        result = svc.create_profile(args.name, args.base, ouster_metadata=_metadata_from(src),
+                                    pairs=pairs)
     else:
-        result = svc.create_profile(args.name, args.base, velodyne_calibration=src.read_bytes())
+        result = svc.create_profile(args.name, args.base, velodyne_calibration=src.read_bytes(),
+                                    pairs=pairs)
     lay = result["layout"]
     print(f"created profile {args.name} version {result['version']} (active) from "
           f"{args.base} version {result['base_version']}: {lay['model']}, {lay['beams']} beams, "
-          f"intensity from {lay['intensity_channel']}", file=sys.stderr)
+          f"intensity from {lay['intensity_channel']}, Q(r) "
+          f"{'fitted on the pairs' if pairs else 'default'}", file=sys.stderr)
     print(json.dumps(result, indent=2, default=float))
     return 0
 
@@ -247,6 +257,11 @@ def add_profiles_parser(sub: Any) -> None:
                    help="the sensor's metadata JSON (or an .osf / bag carrying it)")
     g.add_argument("--velodyne-calibration", metavar="FILE.yaml",
                    help="the ROS velodyne driver's calibration YAML")
+    c.add_argument("--pair", nargs=4, action="append", default=[],
+                   metavar=("REF_SCAN", "REF_LABELS", "NEW_SCAN", "NEW_LABELS"),
+                   help="labelled scans of one scene by the reference sensor (BASE's reference "
+                   "profile, or BASE) and by the new sensor, RELLIS-3D ids; repeatable. Q(r) "
+                   "is fitted on them instead of the default")
     c.add_argument("--store", default=None)
     c.set_defaults(func=cmd_profiles)
     ls = ps.add_parser("list", help="the profiles of the store")

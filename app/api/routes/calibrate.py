@@ -204,17 +204,22 @@ async def _read_sets(
         )
     form = await read_form(request, settings.max_part_bytes)
     try:
-        uploads = collect_sets(form, names)
-        raw = []
-        for parts in uploads:
-            row = []
-            for name, upload in zip(names, parts, strict=True):
-                media = part_media_type(upload) if name.endswith("scan") else None
-                row.append((upload, media, await upload.read()))
-            raw.append(row)
+        return await form_sets(form, names, settings.max_points)
     finally:
         await form.close()  # closes (and so deletes) the spooled temporary files
-    return await run_in_threadpool(decode_sets, raw, names, settings.max_points)
+
+
+async def form_sets(form: FormData, names: Sequence[str], max_points: int) -> list[tuple[Any, ...]]:
+    """The decoded sets of ``names`` parts of a parsed form (see :func:`decode_sets`); the
+    caller closes the form. Decoding runs in the threadpool."""
+    raw = []
+    for parts in collect_sets(form, names):
+        row = []
+        for name, upload in zip(names, parts, strict=True):
+            media = part_media_type(upload) if name.endswith("scan") else None
+            row.append((upload, media, await upload.read()))
+        raw.append(row)
+    return await run_in_threadpool(decode_sets, raw, names, max_points)
 
 
 def _after_publish(service: LidarSegService) -> None:

@@ -1,4 +1,9 @@
-"""Profile inspection (open) and activation / rollback (admin).
+"""Profile inspection (open), registration, and activation / rollback (admin).
+
+``POST /profiles`` takes the registration as JSON, or as multipart: a ``metadata`` part (that
+JSON as a file) followed by labelled paired scans in ``/calibrate/q``'s parts, parsed with the
+calibration uploads' per-part limits and spooling (:mod:`app.api.routes.calibrate`); the new
+profile's Q(r) is then fitted on them (:mod:`app.sensors.onboarding`).
 
 Names and versions come from the URL: they are handed to the service, whose store accepts only
 ``[a-z0-9][a-z0-9-]*`` names and positive integer versions, so nothing here can reach a path
@@ -12,12 +17,16 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query, Request
 from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import FormData, UploadFile
 
 from app.api import SafeJSONResponse
 from app.api.deps import AdminDep, ServiceDep
 from app.api.metrics import show_profiles
-from app.api.schemas import ActivateResult, ProfileList, error_responses
+from app.api.routes.calibrate import Q_PARTS, form_sets, read_form
+from app.api.routes.segment import media_type_of
+from app.api.schemas import ActivateResult, ProfileList, error_responses, multipart_request_body
 from app.errors import BadInput, InvalidParameter, PayloadTooLarge
+from app.service import LidarSegService
 from app.store import parse_version
 
 router = APIRouter(prefix="/profiles", tags=["profiles"])
@@ -59,8 +68,13 @@ async def _registration(request: Request) -> dict[str, Any]:
         body += chunk
         if len(body) > MAX_REGISTRATION_BYTES:
             raise PayloadTooLarge("a registration body is at most 2 MiB")
+    return _registration_doc(bytes(body))
+
+
+def _registration_doc(body: bytes) -> dict[str, Any]:
+    """The registration object of a JSON body (the request's, or its ``metadata`` part)."""
     try:
-        doc = json.loads(bytes(body))
+        doc = json.loads(body)
     except (ValueError, UnicodeDecodeError) as exc:
         raise BadInput("the body must be a JSON object {\"name\", \"from\", "
                        "\"ouster_metadata\" | \"velodyne_calibration\"}") from exc
@@ -83,17 +97,57 @@ async def _registration(request: Request) -> dict[str, Any]:
     return doc
 
 
+async def _registration_with_pairs(
+    request: Request, service: LidarSegService
+) -> tuple[dict[str, Any], list[tuple[Any, ...]]]:
+    """A multipart registration: the ``metadata`` part (the JSON body, as a file), then sets
+    of :data:`~app.api.routes.calibrate.Q_PARTS` (reference sensor as ``ouster_*``, the new
+    sensor as ``velodyne_*``, as ``/calibrate/q`` takes them). Parts are parsed, limited and
+    decoded as every calibration upload is (:mod:`app.api.routes.calibrate`)."""
+    settings = service.settings
+    form = await read_form(request, settings.max_part_bytes)
+    try:
+        items = form.multi_items()
+        metas = [v for k, v in items if k == "metadata"]
+        if len(metas) != 1 or items[0][0] != "metadata":
+            raise InvalidParameter(
+                "a multipart registration starts with one 'metadata' part (the JSON body), "
+                f"then sets of {', '.join(Q_PARTS)} parts")
+        meta = metas[0]
+        body = await meta.read() if isinstance(meta, UploadFile) else meta.encode()
+        if len(body) > MAX_REGISTRATION_BYTES:
+            raise PayloadTooLarge("a registration's metadata part is at most 2 MiB")
+        doc = _registration_doc(body)
+        rest = FormData([(k, v) for k, v in items if k != "metadata"])
+        sets = await form_sets(rest, Q_PARTS, settings.max_points)
+    finally:
+        await form.close()  # closes (and so deletes) the spooled temporary files
+    return doc, sets
+
+
+_REGISTRATION_PARTS = multipart_request_body(("metadata", *Q_PARTS))["requestBody"]["content"]
+
+
 @router.post("", response_class=SafeJSONResponse, dependencies=[AdminDep], status_code=201,
              summary="Register a sensor: a new profile inheriting another profile's models",
+             description="JSON body, or multipart with a `metadata` part (the JSON body) and "
+             "labelled paired scans of the reference and the new sensor, on which the new "
+             "profile's Q(r) is fitted instead of the default.",
              openapi_extra={"requestBody": {"required": True, "content": {
-                 "application/json": {"schema": _REGISTRATION_SCHEMA}}}},
-             responses=error_responses(400, 401, 403, 409, 413, 422, 503, 507))
+                 "application/json": {"schema": _REGISTRATION_SCHEMA},
+                 **_REGISTRATION_PARTS}}},
+             responses=error_responses(400, 401, 403, 409, 413, 415, 422, 503, 507))
 async def create_profile(request: Request, service: ServiceDep) -> dict[str, Any]:
-    doc = await _registration(request)
+    sets: list[tuple[Any, ...]] = []
+    if media_type_of(request.headers.get("content-type")) == "multipart/form-data":
+        doc, sets = await _registration_with_pairs(request, service)
+    else:
+        doc = await _registration(request)
     result: dict[str, Any] = await run_in_threadpool(
         service.create_profile, doc["name"], doc["from"],
         ouster_metadata=doc.get("ouster_metadata"),
         velodyne_calibration=doc.get("velodyne_calibration"),
+        pairs=[(s[0], s[1], s[2], s[3]) for s in sets],
     )
     show_profiles({n: s.version for n, s in service.registry.serving().items()})
     return result
