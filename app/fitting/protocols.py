@@ -35,8 +35,8 @@ FIVE: tuple[int, ...] = tuple(PAPER_CLASSES.values())
 
 
 def check_rellis_ids(gt: npt.ArrayLike) -> None:
-    """InvalidParameter naming the ids of ``gt`` that RELLIS-3D does not define (e.g. a SemanticKITTI
-    label file evaluated without ``--ontology semantickitti``)."""
+    """InvalidParameter naming the ids of ``gt`` that RELLIS-3D does not define (e.g. a
+    SemanticKITTI label file evaluated without ``--ontology semantickitti``)."""
     u = np.unique(np.asarray(gt))
     bad = [int(i) for i in u if int(i) not in RELLIS_ONTOLOGY]
     if bad:

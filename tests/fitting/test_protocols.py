@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.errors import BadInput, InvalidParameter
+from app.errors import InvalidParameter
 from app.fitting.protocols import ProtocolScorer, ProtocolScorers
 
 # ground truth (RELLIS ids), prediction, range (m)
