@@ -130,15 +130,16 @@ POSITION_FEATURES: tuple[str, ...] = ("sqrt_range", "height_above_sensor_ground"
 #: protocols that measure transfer (``make feature-audit``: 8 held-out 45° blocks with a 3°
 #: guard, every labelled class learned, smoothed, paper-protocol mIoU): RELLIS OS1 blocks 38.42
 #: (with the position features 35.92; whole catalogue 37.37, catalogue without position
-#: 37.81); fitted on SemanticKITTI and run on the RELLIS scan 18.63 (3.30 with the position
-#: features, 3.29 whole catalogue, 13.71 catalogue without position).
+#: 37.81); fitted on SemanticKITTI and run on the RELLIS scan 21.03 (4.00 with the position
+#: features, 4.04 whole catalogue, 20.98 catalogue without position).
 DEFAULT_FEATURES: tuple[str, ...] = tuple(
     n for n in FEATURE_NAMES
     if n not in (*POSITION_FEATURES, *_SHAPE, "win_range_std", "win_normal_coherence")
 )
 #: The whole catalogue without the position features: the HDL-64E's set (same audit, on
-#: SemanticKITTI's held-out blocks: vegetation 58.51 IoU, terrain 13.25; the default set
-#: 54.50 / 12.74; the whole catalogue 53.86 / 18.69 but 3.29 mIoU on the RELLIS scan).
+#: SemanticKITTI's held-out blocks: vegetation 61.94 IoU, terrain 14.26; the default set
+#: 61.19 / 12.87; the whole catalogue 59.79 / 18.69, but its position features do not carry
+#: over to another recording: 4.04 mIoU on the RELLIS scan against 20.98).
 TRANSFERABLE_FEATURES: tuple[str, ...] = tuple(
     n for n in FEATURE_NAMES if n not in POSITION_FEATURES
 )
