@@ -502,7 +502,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         print(f"fitting the {args.sensor} {what} on {len(pairs)} scans ({points:,} points)",
               file=sys.stderr)
         refit = svc.calibrate_modes if args.fit_cmd == "modes" else svc.calibrate_fused
-        result = refit(args.sensor, pairs, activate=args.activate)
+        result = refit(args.sensor, pairs, activate=args.activate, ontology=args.ontology)
         print(f"published {args.sensor} version {result['version']} "
               f"({'active' if result['active'] else 'not active'}) from {len(pairs)} scans in "
               f"{time.perf_counter() - t0:.1f} s; {_fold_miou(result['report'])}",
@@ -621,6 +621,8 @@ def build_parser() -> argparse.ArgumentParser:
                        ("fused", "the fused intensity+geometry classifier")):
         f = fit.add_parser(kind, help=f"refit {what} (new version)")
         _labelled_scan_args(f)
+        f.add_argument("--ontology", choices=("rellis", "semantickitti"), default="rellis",
+                       help="the label files' ids (semantickitti: mapped to RELLIS-3D ids)")
     f = fit.add_parser("q", help="refit Q(r) of a Velodyne profile (new version)")
     f.add_argument("--sensor", default="velodyne-vlp32c")
     f.add_argument("--ouster-scan", action="append", required=True)

@@ -6,6 +6,7 @@ nothing here knows about FastAPI.
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
@@ -193,10 +194,13 @@ class LidarSegService:
         return version
 
     def calibrate_modes(
-        self, sensor: str, pairs: list[tuple[Scan, Labels]], *, activate: bool
+        self, sensor: str, pairs: list[tuple[Scan, Labels]], *, activate: bool,
+        ontology: str = "rellis",
     ) -> dict[str, Any]:
-        """Refit ``sensor``'s mode table from labelled scans; publish a new version."""
-        fitted, version = self._refit_from_pairs(sensor, pairs, refit_modes, activate)
+        """Refit ``sensor``'s mode table from labelled scans (ids in ``ontology``:
+        ``"rellis"`` or ``"semantickitti"``); publish a new version."""
+        fitted, version = self._refit_from_pairs(
+            sensor, pairs, functools.partial(refit_modes, ontology=ontology), activate)
         return {
             "sensor": sensor,
             "version": version,
@@ -206,14 +210,17 @@ class LidarSegService:
         }
 
     def calibrate_fused(
-        self, sensor: str, pairs: list[tuple[Scan, Labels]], *, activate: bool
+        self, sensor: str, pairs: list[tuple[Scan, Labels]], *, activate: bool,
+        ontology: str = "rellis",
     ) -> dict[str, Any]:
-        """Refit ``sensor``'s fused intensity+geometry classifier; publish a new version.
+        """Refit ``sensor``'s fused intensity+geometry classifier from labelled scans (ids in
+        ``ontology``); publish a new version.
 
         The profile then selects whichever classifier (fused or mode table) validates better
         on held-out blocks of the uploads; the answer says which.
         """
-        fitted, version = self._refit_from_pairs(sensor, pairs, refit_fused, activate)
+        fitted, version = self._refit_from_pairs(
+            sensor, pairs, functools.partial(refit_fused, ontology=ontology), activate)
         return {
             "sensor": sensor,
             "version": version,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Sequence
 from pathlib import PurePosixPath
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
@@ -230,14 +230,21 @@ ActivateQuery = Annotated[bool, Query(description="make the new version serve im
 SensorQuery = Annotated[str, Query(description="profile to refit")]
 
 
+OntologyQuery = Annotated[
+    Literal["rellis", "semantickitti"],
+    Query(description="the label files' ids: RELLIS-3D (default) or SemanticKITTI (mapped to "
+                      "RELLIS-3D ids, app/datasets/semantickitti.py)"),
+]
+
+
 async def _refit_pairs(
     request: Request, service: LidarSegService, sensor: str, activate: bool,
-    refit: Callable[..., dict[str, Any]],
+    refit: Callable[..., dict[str, Any]], ontology: str = "rellis",
 ) -> SafeJSONResponse:
     """Read (scan, labels) pairs, run ``refit`` off the event loop, answer 201."""
     sets = await _read_sets(request, service, sensor, MODE_PARTS)
     pairs = [(s[0], s[1]) for s in sets]
-    body = await run_in_threadpool(refit, sensor, pairs, activate=activate)
+    body = await run_in_threadpool(refit, sensor, pairs, activate=activate, ontology=ontology)
     _after_publish(service)
     return SafeJSONResponse(body, status_code=201)
 
@@ -251,9 +258,11 @@ REFIT_ERRORS = error_responses(400, 401, 403, 404, 409, 415, 422, 503, 507)
              responses={201: {"model": ModesRefit}, **REFIT_ERRORS},
              openapi_extra=multipart_request_body(MODE_PARTS))
 async def calibrate_modes(
-    request: Request, service: ServiceDep, sensor: SensorQuery, activate: ActivateQuery = False
+    request: Request, service: ServiceDep, sensor: SensorQuery, activate: ActivateQuery = False,
+    ontology: OntologyQuery = "rellis",
 ) -> SafeJSONResponse:
-    return await _refit_pairs(request, service, sensor, activate, service.calibrate_modes)
+    return await _refit_pairs(request, service, sensor, activate, service.calibrate_modes,
+                              ontology)
 
 
 @router.post("/fused", status_code=201, response_class=SafeJSONResponse,
@@ -261,9 +270,11 @@ async def calibrate_modes(
              responses={201: {"model": FusedRefit}, **REFIT_ERRORS},
              openapi_extra=multipart_request_body(MODE_PARTS))
 async def calibrate_fused(
-    request: Request, service: ServiceDep, sensor: SensorQuery, activate: ActivateQuery = False
+    request: Request, service: ServiceDep, sensor: SensorQuery, activate: ActivateQuery = False,
+    ontology: OntologyQuery = "rellis",
 ) -> SafeJSONResponse:
-    return await _refit_pairs(request, service, sensor, activate, service.calibrate_fused)
+    return await _refit_pairs(request, service, sensor, activate, service.calibrate_fused,
+                              ontology)
 
 
 @router.post("/q", status_code=201, response_class=SafeJSONResponse,
