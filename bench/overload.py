@@ -39,6 +39,8 @@ import httpx
 import numpy as np
 import psutil
 
+from bench.results_doc import lookup
+
 REPO = Path(__file__).resolve().parents[1]
 OS1 = "rellis3d/os1/000001.bin"
 OCTET = "application/octet-stream"
@@ -197,19 +199,10 @@ def _pathological_bodies() -> dict[str, tuple[bytes, str]]:
     }
 
 
-def _lookup(doc: dict[str, Any], path: str) -> Any:
-    cur: Any = doc
-    for key in path.split("."):
-        if not isinstance(cur, dict) or key not in cur:
-            return None
-        cur = cur[key]
-    return cur
-
-
 def check(doc: dict[str, Any]) -> list[dict[str, Any]]:
     out = []
     for name, path, op, bound in TARGETS:
-        value = _lookup(doc, path)
+        value = lookup(doc, path)
         ok = value is not None and (value <= bound if op == "<=" else value >= bound)
         out.append({"target": name, "key": path, "bound": bound, "op": op, "value": value,
                     "pass": bool(ok)})

@@ -86,6 +86,7 @@ from app.pipeline.segmenter import PROFILE_FILE, Segmenter  # noqa: E402
 from app.profiles import SensorProfile  # noqa: E402
 from app.store import ModelStore  # noqa: E402
 from bench import overload  # noqa: E402
+from bench.results_doc import lookup  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 OUSTER = "ouster-os1-64"
@@ -640,15 +641,6 @@ def reference(scan: Path, version_dir: Path, scale: float, threads: int, repeat:
 
 
 # ---------------------------------------------------------------------------- report
-def lookup(doc: dict[str, Any], path: str) -> Any:
-    cur: Any = doc
-    for key in path.split("."):
-        if not isinstance(cur, dict) or key not in cur:
-            return None
-        cur = cur[key]
-    return cur
-
-
 def check_targets(doc: dict[str, Any],
                   targets: tuple[Target, ...] = TARGETS) -> list[dict[str, Any]]:
     """Each target's value and status: ``PASS``; ``FAIL`` (missed on undisturbed measurements,

@@ -31,7 +31,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +54,7 @@ from app.fitting.protocols import ProtocolScorers
 from app.fitting.qr import QFitter
 from app.fitting.transfer import load_rigid_transform, transfer_labels
 from app.formats import read_labels, read_scan, semantic_ids
-from app.pipeline.features import TRANSFERABLE_FEATURES, FeatureParams, PointFeatures
+from app.pipeline.features import TRANSFERABLE_FEATURES, FeatureParams
 from app.pipeline.segmenter import FUSED_FILE, PROFILE_FILE, REPORT_FILE, Segmenter
 from app.profiles import SensorProfile, builtin_profiles
 from app.scan import Scan
@@ -83,13 +83,12 @@ def kitti_q_fitter() -> QFitter:
 
 
 @dataclass
-class Recording:
-    """One labelled recording as a profile featurises it (for the cross-recording scores)."""
+class LabelledRecording:
+    """One labelled recording, prepared by its own sensor's profile (for the scores across
+    recordings and the pooled fits)."""
 
     name: str
-    profile: str
     data: list[LabelledScan]
-    features: list[list[PointFeatures]] = field(default_factory=list)
 
 
 def load_pairs(files: Sequence[tuple[str, str]]) -> list[tuple[Scan, np.ndarray]]:
@@ -116,7 +115,7 @@ def load_q_sets(
 
 
 def score_model_on(
-    model_files: dict[str, bytes], target_files: dict[str, bytes], rec: Recording,
+    model_files: dict[str, bytes], target_files: dict[str, bytes], rec: LabelledRecording,
 ) -> dict[str, Any]:
     """Scores of the fused model of ``model_files`` (with its own ``min_confidence``) run on
     every scan of ``rec`` through the profile of ``target_files`` (its Q(r), normals, range
@@ -199,16 +198,16 @@ def build(data: Path, store_root: Path, *, activate: bool = True) -> dict[str, A
 
     # --- Across recordings and sensors: every model on every other labelled recording.
     recordings = {
-        ouster.name: Recording("RELLIS-3D os1/000001 (Ouster OS1-64)", ouster.name,
-                               prepare(ouster, [(os_scan, os_labels)], [OS1_SCAN])),
-        velodyne.name: Recording("RELLIS-3D vlp32c/vel000104 (VLP-32C, transferred labels)",
-                                 velodyne.name,
-                                 prepare(velodyne, [(vel_scan, vel_labels)], [source],
-                                         q=Segmenter.from_files(vel_fit.files).q)),
-        hdl.name: Recording("SemanticKITTI seq00 frames 0-2 (HDL-64E)", hdl.name,
-                            prepare(hdl, kitti, kitti_sources,
-                                    q=Segmenter.from_files(hdl_fit.files).q,
-                                    ontology="semantickitti")),
+        ouster.name: LabelledRecording("RELLIS-3D os1/000001 (Ouster OS1-64)",
+                                       prepare(ouster, [(os_scan, os_labels)], [OS1_SCAN])),
+        velodyne.name: LabelledRecording(
+            "RELLIS-3D vlp32c/vel000104 (VLP-32C, transferred labels)",
+            prepare(velodyne, [(vel_scan, vel_labels)], [source],
+                    q=Segmenter.from_files(vel_fit.files).q)),
+        hdl.name: LabelledRecording("SemanticKITTI seq00 frames 0-2 (HDL-64E)",
+                                    prepare(hdl, kitti, kitti_sources,
+                                            q=Segmenter.from_files(hdl_fit.files).q,
+                                            ontology="semantickitti")),
     }
     fits = {ouster.name: os_fit, velodyne.name: vel_fit, hdl.name: hdl_fit}
     _pooled(fits, recordings, {
@@ -249,7 +248,8 @@ class Upload:
 
 
 def _pooled(
-    fits: dict[str, FittedVersion], recordings: dict[str, Recording], uploads: dict[str, Upload],
+    fits: dict[str, FittedVersion], recordings: dict[str, LabelledRecording],
+    uploads: dict[str, Upload],
 ) -> None:
     """Measure, on each recording's held-out blocks, a fused model whose training data also
     holds every labelled point of the other sensors' recordings, and record it in the report's

@@ -419,11 +419,6 @@ def select_min_confidence(validation: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def fold_masks(xyz: np.ndarray, folds: FoldSpec = BLOCKS) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(train, test) masks of the held-out parts every report uses."""
-    return folds.masks(xyz)
-
-
 def _class_stats(data: Sequence[LabelledScan], rhos: Sequence[np.ndarray]) -> dict[str, Any]:
     out = {}
     for name, cid in PAPER_CLASSES.items():
@@ -688,7 +683,7 @@ def refit_fused(
     assert base.classifier is not None  # from_files always loads the mode table
     alpha_max = float(np.deg2rad(profile.alpha_max_deg))
     for d in data:
-        tests = np.logical_or.reduce([t for _, t in fold_masks(d.scan.xyz, folds)])
+        tests = np.logical_or.reduce([t for _, t in folds.masks(d.scan.xyz)])
         rho = reflectivity(d.features, base.alpha_model, alpha_max)
         scorer.add(d.labels, _predict(base.classifier.table, d.features, rho), d.features.rng,
                    tests, d.truth)

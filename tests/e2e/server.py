@@ -77,11 +77,17 @@ def start_server(template: tuple[Path, bool], workdir: Path, *, workers: int = 1
     with open(log, "wb") as fh:
         proc = subprocess.Popen(cmd, cwd=REPO, env=full_env, stdout=fh, stderr=subprocess.STDOUT,
                                 start_new_session=True)
-    server = Server(f"http://127.0.0.1:{port}", store, log, proc, real)
+    return wait_ready(Server(f"http://127.0.0.1:{port}", store, log, proc, real))
+
+
+def wait_ready(server: Server) -> Server:
+    """``server`` once its /readyz answers 200; AssertionError with its log if it exits or is
+    not ready within STARTUP_TIMEOUT_S (then it is stopped)."""
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     while True:
-        if proc.poll() is not None:
-            raise AssertionError(f"server exited with {proc.returncode}:\n{server.log_tail()}")
+        if server.proc.poll() is not None:
+            raise AssertionError(
+                f"server exited with {server.proc.returncode}:\n{server.log_tail()}")
         try:
             if httpx.get(server.url + "/readyz", timeout=2).status_code == 200:
                 return server

@@ -21,7 +21,7 @@ from pathlib import Path
 import httpx
 
 from tests.api.helpers import TOKEN
-from tests.e2e.server import REPO, STARTUP_TIMEOUT_S, Server, free_port, stop_server
+from tests.e2e.server import REPO, Server, free_port, stop_server, wait_ready
 
 __all__ = ["HealthProbe", "Server", "start_limited", "stop_server"]
 
@@ -47,20 +47,7 @@ def start_limited(template: tuple[Path, bool], workdir: Path, env: dict[str, str
     with open(log, "wb") as fh:
         proc = subprocess.Popen(cmd, cwd=REPO, env=full_env, stdout=fh, stderr=subprocess.STDOUT,
                                 start_new_session=True, preexec_fn=limit)
-    server = Server(f"http://127.0.0.1:{port}", store, log, proc, real)
-    deadline = time.monotonic() + STARTUP_TIMEOUT_S
-    while True:
-        if proc.poll() is not None:
-            raise AssertionError(f"server exited with {proc.returncode}:\n{server.log_tail()}")
-        try:
-            if httpx.get(server.url + "/readyz", timeout=2).status_code == 200:
-                return server
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > deadline:
-            stop_server(server)
-            raise AssertionError(f"server not ready in time:\n{server.log_tail()}")
-        time.sleep(0.2)
+    return wait_ready(Server(f"http://127.0.0.1:{port}", store, log, proc, real))
 
 
 class HealthProbe:
