@@ -37,8 +37,6 @@ from app.errors import (
 from app.profiles import EgoBox
 from app.recordings.cli import add_profiles_parser, add_recording_arguments
 
-SCAN_EXTENSIONS = (".bin", ".npy", ".ply", ".pcd")
-
 
 def _store(arg: str | None) -> Path:
     """--store, else LIDARSEG_STORE, else the repository's model_store/."""
@@ -54,10 +52,12 @@ def _service(store: str | None) -> Any:
 
 
 def _scan_files(target: Path) -> list[Path]:
+    from app.formats import EXTENSIONS
+
     if target.is_dir():
-        files = sorted(p for p in target.iterdir() if p.suffix.lower() in SCAN_EXTENSIONS)
+        files = sorted(p for p in target.iterdir() if p.suffix.lower() in EXTENSIONS)
         if not files:
-            raise BadInput(f"no scan files ({', '.join(SCAN_EXTENSIONS)}) in {target}")
+            raise BadInput(f"no scan files ({', '.join(EXTENSIONS)}) in {target}")
         return files
     if not target.exists():
         raise BadInput(f"no such file: {target}")

@@ -21,7 +21,8 @@ from app.errors import (
     NotFound,
     PayloadTooLarge,
 )
-from app.fitting.profile_fit import FittedVersion, refit_fused, refit_modes, refit_q
+from app.fitting.profile_fit import FittedVersion
+from app.fitting.refit import refit_fused, refit_modes, refit_q
 from app.formats._common import quoted
 from app.pipeline.routing import RoutingDecision, check_explicit, route
 from app.pipeline.segmenter import (

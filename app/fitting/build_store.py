@@ -40,18 +40,11 @@ import numpy as np
 from app.datasets import semantickitti
 from app.errors import BadInput, LidarSegError
 from app.fitting.fused_train import FusedConfig
-from app.fitting.profile_fit import (
-    DEFAULT_FUSED,
-    FittedVersion,
-    LabelledScan,
-    fit_reference_version,
-    point_features,
-    prepare,
-    refit_fused,
-    refit_q,
-)
+from app.fitting.labelled import LabelledScan, point_features, prepare
+from app.fitting.profile_fit import DEFAULT_FUSED, FittedVersion, fit_reference_version
 from app.fitting.protocols import ProtocolScorers
 from app.fitting.qr import QFitter
+from app.fitting.refit import refit_fused, refit_q
 from app.fitting.transfer import load_rigid_transform, transfer_labels
 from app.formats import read_labels, read_scan, semantic_ids
 from app.pipeline.features import TRANSFERABLE_FEATURES, FeatureParams
@@ -259,7 +252,7 @@ def _pooled(
         fit = fits[name]
         # The VLP-32C's labels are the Ouster scan's, transferred: never pooled with it.
         others = [r for n, r in recordings.items() if n not in (name, "velodyne-vlp32c")]
-        extra = [(pf, d) for rec in others
+        extra = [(d, pf) for rec in others
                  for pf, d in zip(point_features(rec.data, up.cfg), rec.data, strict=True)]
         pooled = refit_fused(
             {k: v for k, v in fit.files.items() if k != "checksums.json"}, up.pairs,

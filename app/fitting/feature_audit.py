@@ -29,17 +29,19 @@ import numpy as np
 from app.datasets import semantickitti
 from app.errors import LidarSegError
 from app.fitting.build_store import KITTI_FRAMES, OS1_LABELS, OS1_SCAN, kitti_q_fitter, load_pairs
+from app.fitting.fused_stream import FusedPlan, fit_fused_streaming
 from app.fitting.fused_train import FusedConfig, fit_fused
-from app.fitting.profile_fit import (
+from app.fitting.labelled import (
+    BLOCKS,
     LabelledScan,
-    _fused_labels,
-    _rows,
-    fit_q,
+    fold_rows,
+    fused_labels,
     point_features,
     prepare,
-    validate_folds,
 )
 from app.fitting.protocols import ProtocolScorers
+from app.fitting.refit import fit_q
+from app.fitting.scans import uploaded_items
 from app.formats import semantic_ids
 from app.pipeline.features import (
     DEFAULT_FEATURES,
@@ -64,11 +66,11 @@ def _cross(model_cfg: FusedConfig, train: Sequence[LabelledScan],
     """Fit on every labelled point of ``train``, score on ``test`` (features of the test
     scans computed with the model's own parameters, as a shipped model would)."""
     everything = [np.ones(len(d.scan), dtype=bool) for d in train]
-    model = fit_fused(_rows(point_features(train, model_cfg), train, everything, model_cfg),
+    model = fit_fused(fold_rows(point_features(train, model_cfg), train, everything, model_cfg),
                       model_cfg)
     scorer = ProtocolScorers(near_range_m, any(d.truth is not None for d in test))
     for group, d in zip(point_features(test, model_cfg), test, strict=True):
-        labels, _ = _fused_labels(model, group[0], model_cfg.smoothing)
+        labels, _ = fused_labels(model, group[0], model_cfg.smoothing)
         scorer.add(d.labels, labels, d.features.rng, truth=d.truth)
     return {k: {"miou": v["miou"], "iou": v["iou"]} for k, v in scorer.result().items()}
 
@@ -84,6 +86,8 @@ def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS)) -> dict[str, An
     q = fit_q(ouster, hdl, q_sets, kitti_q_fitter()).q_
     os_data = prepare(ouster, [(os_scan, os_labels)], [OS1_SCAN])
     k_data = prepare(hdl, kitti, list(KITTI_FRAMES), q=q, ontology="semantickitti")
+    os_items = uploaded_items([(os_scan, os_labels)], [OS1_SCAN])
+    k_items = uploaded_items(kitti, list(KITTI_FRAMES))
     out: dict[str, Any] = {"computed_on": {
         "os1_blocks": "held-out blocks of RELLIS-3D os1/000001",
         "kitti_blocks": "held-out blocks of SemanticKITTI seq00 frames 0-2",
@@ -94,8 +98,10 @@ def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS)) -> dict[str, An
         names = FEATURE_SETS[name]
         cfg = FusedConfig(features=names)
         kcfg = FusedConfig(features=names, params=FeatureParams(target_cols=1024))
-        v_os = validate_folds(os_data, ouster, None, fused=cfg, modes=False)["fused_smoothed"]
-        v_k = validate_folds(k_data, hdl, None, fused=kcfg, modes=False)["fused_smoothed"]
+        v_os = fit_fused_streaming(FusedPlan(ouster, None, cfg, BLOCKS), os_items,
+                                   final=False).validation["fused_smoothed"]
+        v_k = fit_fused_streaming(FusedPlan(hdl, q, kcfg, BLOCKS, "semantickitti"), k_items,
+                                  final=False).validation["fused_smoothed"]
         out["sets"][name] = {
             "features": list(names),
             "os1_blocks": {k: v_os[k]["miou"] for k in ("paper_protocol", "all_labelled")},

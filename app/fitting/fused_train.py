@@ -34,6 +34,7 @@ import numpy.typing as npt
 
 from app.errors import BadInput, InvalidParameter, NotFitted
 from app.fitting.alpha_train import ONNX_IR_VERSION, ONNX_OPSET
+from app.fitting.reservoir import RowSample, row_keys
 from app.pipeline.features import (
     DEFAULT_FEATURES,
     FeatureParams,
@@ -318,19 +319,28 @@ def training_rows(
     Returns:
         (X (R, F) float32, y (R,) int64 label ids).
     """
-    lab = np.asarray(labels)
     m = np.asarray(mask, dtype=bool)
     n = feats.valid.shape[0]
-    if lab.shape != (n,) or m.shape != (n,):
+    if m.shape != (n,):
         raise BadInput(f"labels and mask must have one entry per point ({n})")
-    pts = feats.points
-    lp = lab[pts].astype(np.int64)
-    if cfg.classes == "paper":
-        known = np.isin(lp, np.asarray(list(PAPER_CLASSES.values()), dtype=np.int64))
-    else:
-        known = lp != OTHER_ID
-    keep = m[pts] & known
+    known, lp = labelled_rows(feats, labels, cfg)
+    keep = m[feats.points] & known
     return feats.matrix[keep], lp[keep]
+
+
+def labelled_rows(
+    feats: PointFeatures, labels: npt.ArrayLike, cfg: FusedConfig
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.int64]]:
+    """((M,) bool: the feature rows that are training rows, (M,) int64: every row's label id)
+    of one scan: rows of labelled points (``classes="labelled"``) or of the five classes."""
+    lab = np.asarray(labels)
+    n = feats.valid.shape[0]
+    if lab.shape != (n,):
+        raise BadInput(f"labels and mask must have one entry per point ({n})")
+    lp = lab[feats.points].astype(np.int64)
+    if cfg.classes == "paper":
+        return np.isin(lp, np.asarray(list(PAPER_CLASSES.values()), dtype=np.int64)), lp
+    return lp != OTHER_ID, lp
 
 
 def fit_fused(
@@ -338,33 +348,38 @@ def fit_fused(
 ) -> FusedMLPClassifier:
     """Fit the fused network on the training rows of several scans (see
     :func:`training_rows`): classes with fewer than ``cfg.min_class_rows`` rows are not
-    learned, the others get at most ``cfg.max_rows_per_class`` rows (seeded subsample)."""
+    learned, the others get at most ``cfg.max_rows_per_class`` rows (the seeded bottom-k
+    sample of :mod:`app.fitting.reservoir`, as a streaming fit takes them)."""
     if not rows:
         raise InvalidParameter("no labelled scans to fit the fused model on")
-    x = np.concatenate([r[0] for r in rows]).astype(np.float32, copy=False)
-    y = np.concatenate([r[1] for r in rows])
-    if y.size == 0:
+    sample = RowSample.empty(cfg.max_rows_per_class, 1, len(cfg.features))
+    sample.merge(*(RowSample.of_rows(cfg.max_rows_per_class, 1, x, y,
+                                     row_keys("rows", cfg.seed, i, len(y)),
+                                     np.ones(len(y), dtype=np.uint32))
+                   for i, (x, y) in enumerate(rows)))
+    x, y = sample.subset(0)
+    return fit_fused_sample(x, y, sample.seen_counts(0), cfg)
+
+
+def fit_fused_sample(
+    x: F32, y: npt.NDArray[np.int64], seen: dict[int, int], cfg: FusedConfig
+) -> FusedMLPClassifier:
+    """Fit the fused network on a sample of rows: (R, F) float32 ``x``, (R,) int64 class ids
+    ``y`` (at most ``cfg.max_rows_per_class`` per class) and ``seen``, the rows of each class
+    before the cap; classes seen fewer than ``cfg.min_class_rows`` times are not learned."""
+    if not seen or sum(seen.values()) == 0:
         raise InvalidParameter(
             "none of the uploaded points carries a label (all are 0 / void); upload labelled "
             "scans"
         )
-    ids, counts = np.unique(y, return_counts=True)
-    learned = ids[counts >= cfg.min_class_rows]
-    if learned.size < 2:
-        have = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+    learned = [c for c, n in sorted(seen.items()) if n >= cfg.min_class_rows]
+    if len(learned) < 2:
         raise InvalidParameter(
             f"the fused model needs at least 2 classes with {cfg.min_class_rows} or more "
-            f"labelled points; the uploads have {have}"
+            f"labelled points; the uploads have {dict(sorted(seen.items()))}"
         )
-    gen = np.random.default_rng(cfg.seed)
-    keep = []
-    for c in learned:
-        idx = np.flatnonzero(y == c)
-        if idx.size > cfg.max_rows_per_class:
-            idx = np.sort(gen.choice(idx, cfg.max_rows_per_class, replace=False))
-        keep.append(idx)
-    sel = np.concatenate(keep)
-    return cfg.estimator().fit(x[sel], y[sel])
+    keep = np.isin(y, np.asarray(learned, dtype=np.int64))
+    return cfg.estimator().fit(x[keep], y[keep])
 
 
 def fused_manifest(

@@ -198,6 +198,26 @@ class ProtocolScorers:
                 sc.add(truth, pred, rng, mask)
         return self
 
+    def merge(self, other: ProtocolScorers) -> ProtocolScorers:
+        """Add another set's counts (same protocols)."""
+        if set(other.scorers) != set(self.scorers):
+            raise InvalidParameter("cannot merge scores of different protocol sets")
+        for key, sc in self.scorers.items():
+            sc.merge(other.scorers[key])
+        return self
+
+    def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
+        """The confusion counts as ``{prefix + protocol key: (K+1, K+1) int64}``."""
+        return {prefix + key: sc.confusion for key, sc in self.scorers.items()}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str, near_range_m: float,
+                    semantickitti: bool) -> ProtocolScorers:
+        out = cls(near_range_m, semantickitti)
+        for key, sc in out.scorers.items():
+            sc.confusion = np.asarray(arrays[prefix + key], dtype=np.int64).copy()
+        return out
+
     def result(self) -> dict[str, Any]:
         """``{protocol key: {"iou", "miou", "points", "confusion"}}``; the paper protocols'
         confusion is (K, K+1) (rows: true class, columns: predicted, last = anything else),

@@ -97,8 +97,8 @@ def _fitted_q(reference: SensorProfile, profile: SensorProfile, pairs: Sequence[
     count that differs from its scan's points, no class both scans see in enough range bins).
     """
     # Imported here: the fitting stack (ONNX training among it) is only needed with pairs.
-    from app.fitting.profile_fit import fit_q
     from app.fitting.qr import QFitter
+    from app.fitting.refit import fit_q
     from app.service import mask_impossible_intensity
 
     # The same masking /calibrate/q applies: intensities no sensor reports never reach a fit.

@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 
 from app.api.routes.segment import FEATURES_DTYPE
 from app.fitting.fused_train import FusedConfig
-from app.fitting.profile_fit import refit_fused
+from app.fitting.refit import refit_fused
 from app.main import create_app
 from app.pipeline.segmenter import PROFILE_FILE
 from app.profiles import SensorProfile

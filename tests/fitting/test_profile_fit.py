@@ -8,18 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.fitting.fused_stream import FusedPlan, fit_fused_streaming
 from app.fitting.fused_train import FusedConfig
+from app.fitting.labelled import BLOCKS, CONFIDENCE_GRID, prepare
 from app.fitting.profile_fit import (
-    CONFIDENCE_GRID,
     AlphaConfig,
     FittedVersion,
     _select_classifier,
     fit_reference_version,
-    prepare,
-    refit_fused,
-    refit_modes,
     validate_folds,
 )
+from app.fitting.refit import refit_fused, refit_modes
+from app.fitting.scans import uploaded_items
 from app.formats import read_labels, read_scan, semantic_ids
 from app.pipeline.alpha import GeometricAlpha
 from app.pipeline.segmenter import FUSED_FILE, PROFILE_FILE, Segmenter
@@ -152,7 +152,9 @@ def test_fused_beats_the_mode_table_on_rellis(rellis_os1: tuple[Path, Path]) -> 
     labels = read_labels(label_path, n_points=len(scan))
     data = prepare(PROFILE, [(scan, labels)], [scan_path.name])
     cfg = FusedConfig(hidden=(16,), epochs=10, max_rows_per_class=6000)
-    val = validate_folds(data, PROFILE, None, fixed_alpha=GeometricAlpha(), fused=cfg)
+    val = validate_folds(data, PROFILE, None, fixed_alpha=GeometricAlpha())
+    val |= fit_fused_streaming(FusedPlan(PROFILE, None, cfg, BLOCKS),
+                               uploaded_items([(scan, labels)]), final=False).validation
     modes = val["alpha_model"]["paper_protocol"]["miou"]
     fused = val["fused_smoothed"]["paper_protocol"]["miou"]
     # held-out blocks (the shipped config validates at 38.4 against 14.3: report.json)

@@ -13,16 +13,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from app.fitting.labelled import LabelledScan, prepare, reflectivity
 from app.fitting.metrics import confusion_matrix, eval_mask
-from app.fitting.profile_fit import (
-    AlphaConfig,
-    FittedVersion,
-    LabelledScan,
-    fit_reference_version,
-    prepare,
-    refit_q,
-    reflectivity,
-)
+from app.fitting.profile_fit import AlphaConfig, FittedVersion, fit_reference_version
+from app.fitting.refit import refit_q
 from app.pipeline.alpha import AlphaModel
 from app.pipeline.segmenter import Segmenter
 from app.profiles import PAPER_CLASSES, SensorProfile, builtin_profiles

@@ -21,8 +21,8 @@ from fastapi.testclient import TestClient
 
 from app.cli import main
 from app.fitting.build_store import TRANSFER_MAX_DISTANCE_M
-from app.fitting.profile_fit import fit_q
 from app.fitting.qr import QFitter
+from app.fitting.refit import fit_q
 from app.fitting.transfer import load_rigid_transform, transfer_labels
 from app.formats import read_labels, read_scan, semantic_ids
 from app.main import create_app

@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from app.fitting.profile_fit import refit_modes
+from app.fitting.refit import refit_modes
 from app.formats import read_labels, read_scan
 from app.reports.stats import plot_data_for_version
 from app.store import ModelStore

@@ -1,0 +1,538 @@
+"""The fused classifier fitted and validated scan by scan, in memory bounded whatever the
+number of scans, on this process or a Dask cluster, resumable.
+
+Two passes over the scans, each a map of a per-scan function (:mod:`app.fitting.cluster`)
+whose results merge exactly and in any order:
+
+1. **featurise** (:func:`scan_stats`): read and featurise a scan; offer its training rows
+   (every feature grouping, every labelled point) to a bottom-k sample per (subset, class)
+   (:class:`app.fitting.reservoir.RowSample`): subset k < K holds the rows of fold k's
+   training part, subset K every row (the shipped model); count its labelled points; score
+   the base version's mode table on its held-out parts.
+2. **score** (:func:`scan_scores`): featurise again (the served grouping only) and score
+   every fold's model on that fold's held-out part (confusion counts).
+
+Between the passes the client fits the K fold models and the final model on the merged
+sample; so the sample, the fits and the scores are the same whatever the number of workers or
+the order scans finish in, and the model bytes are too. Per-scan results go to a
+:class:`app.fitting.fit_cache.FitCache` when one is given: a fit killed part-way and run again
+with the same arguments recomputes only the scans it had not finished.
+
+Validation: held-out blocks within each scan when the fit has one recording, held-out
+recordings when it has several (:meth:`app.fitting.labelled.FoldSpec.across`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+
+from app.errors import (
+    BadInput,
+    InvalidParameter,
+    LidarSegError,
+    PayloadTooLarge,
+    UnsupportedMediaType,
+)
+from app.fitting.cluster import InProcessMapper, ScanMapper
+from app.fitting.fit_cache import FitCache, array_json, cache_key, json_array
+from app.fitting.fused_train import (
+    FusedConfig,
+    FusedMLPClassifier,
+    fit_fused_sample,
+    fused_manifest,
+    labelled_rows,
+)
+from app.fitting.labelled import (
+    CONFIDENCE_GRID,
+    FoldSpec,
+    LabelledScan,
+    geometric_segmenter,
+    predict_modes,
+    prepare_scan,
+    reflectivity,
+    validation_header,
+)
+from app.fitting.protocols import ProtocolScorers
+from app.fitting.reservoir import RowSample, row_keys
+from app.fitting.scans import ScanItem
+from app.pipeline.features import PointFeatures, compute_features, phases
+from app.pipeline.fused import SmoothingParams, point_confidence, smooth_labels
+from app.pipeline.segmenter import PROFILE_FILE, Q_FILE, Segmenter
+from app.profiles import QModel, SensorProfile
+from app.reports.ontology import class_name
+
+T = TypeVar("T")
+Progress = Callable[[Iterable[T], int, str], Iterable[T]]
+#: Per-scan samples are merged into the running sample once they hold this many rows (one
+#: sort per batch instead of one per scan).
+MERGE_BATCH_ROWS = 400_000
+
+
+@dataclass(frozen=True)
+class FusedPlan:
+    """Everything a per-scan function needs (sent once to every worker).
+
+    profile, q: featurise with this profile and Q(r). cfg: features and model settings.
+    folds: the held-out parts. ontology: the label files' ids. base_files: a base version's
+    files whose mode table is scored on the held-out parts (None: not scored).
+    """
+
+    profile: SensorProfile
+    q: QModel | None
+    cfg: FusedConfig
+    folds: FoldSpec
+    ontology: str = "rellis"
+    base_files: Mapping[str, bytes] | None = None
+
+    @property
+    def n_subsets(self) -> int:
+        return self.folds.n_folds + 1
+
+    @property
+    def semantickitti(self) -> bool:
+        return self.ontology == "semantickitti"
+
+    def digest(self) -> str:
+        """sha256 hex of everything that determines a scan's statistics."""
+        h = hashlib.sha256()
+        h.update(self.profile.model_dump_json().encode())
+        h.update(self.q.model_dump_json().encode() if self.q is not None else b"-")
+        h.update(json.dumps(self.cfg.to_dict(), sort_keys=True, default=str).encode())
+        h.update(json.dumps(self.folds.to_dict(), sort_keys=True).encode())
+        h.update(self.ontology.encode())
+        base = self.base_files or {}
+        for name in sorted(base):
+            if name not in (PROFILE_FILE, Q_FILE, "report.json", "checksums.json"):
+                h.update(name.encode() + hashlib.sha256(base[name]).digest())
+        return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class ScanFailure:
+    """A scan that cannot be used, and why (one sentence naming the file; ``kind``: the
+    error's class, so a stopped fit answers as that error would: 400, 413, 415, 422)."""
+
+    name: str
+    message: str
+    kind: type[LidarSegError] = BadInput
+    is_file: bool = True
+
+    @classmethod
+    def of(cls, item: ScanItem, exc: LidarSegError) -> ScanFailure:
+        kind = type(exc) if type(exc) in _PLAIN_ERRORS else BadInput
+        return cls(item.name, str(exc), kind, item.scan_path is not None)
+
+    def error(self) -> LidarSegError:
+        hint = (" (fix or remove it, or rerun with --skip-bad to fit without it); nothing was "
+                "published" if self.is_file else "; nothing was published")
+        return self.kind(f"{self.message}{hint}")
+
+
+#: Error classes re-raised as they are (one-message constructors).
+_PLAIN_ERRORS = (BadInput, InvalidParameter, PayloadTooLarge, UnsupportedMediaType)
+
+
+@dataclass
+class ScanStats:
+    """What pass 1 keeps of one scan (and, merged, of many)."""
+
+    entries: list[dict[str, Any]]
+    sample: RowSample
+    labelled: dict[int, int]
+    base: ProtocolScorers | None
+
+    def merge(self, other: ScanStats) -> ScanStats:
+        self.entries += other.entries
+        for c, n in other.labelled.items():
+            self.labelled[c] = self.labelled.get(c, 0) + n
+        if self.base is not None and other.base is not None:
+            self.base.merge(other.base)
+        return self
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        out = self.sample.to_arrays("s_")
+        out["meta"] = json_array({"entries": self.entries,
+                                  "labelled": {str(c): n for c, n in self.labelled.items()},
+                                  "base": self.base is not None})
+        if self.base is not None:
+            out.update(self.base.to_arrays("b_"))
+        return out
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray], plan: FusedPlan) -> ScanStats:
+        meta = array_json(a["meta"])
+        base = (ProtocolScorers.from_arrays(a, "b_", plan.profile.near_range_m,
+                                            plan.semantickitti) if meta["base"] else None)
+        return cls(list(meta["entries"]), RowSample.from_arrays(a, "s_"),
+                   {int(c): int(n) for c, n in meta["labelled"].items()}, base)
+
+
+@dataclass
+class ScanScores:
+    """What pass 2 keeps of one scan (and, merged, of many): ProtocolScorers per model key."""
+
+    scorers: dict[str, ProtocolScorers]
+
+    def merge(self, other: ScanScores) -> ScanScores:
+        for k, sc in other.scorers.items():
+            self.scorers[k].merge(sc)
+        return self
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        for k, sc in self.scorers.items():
+            out.update(sc.to_arrays(f"{k}|"))
+        return out
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray], plan: FusedPlan) -> ScanScores:
+        return cls({k: ProtocolScorers.from_arrays(a, f"{k}|", plan.profile.near_range_m,
+                                                   plan.semantickitti)
+                    for k in score_keys()})
+
+
+def score_keys() -> list[str]:
+    """The models every fold scores: no smoothing, smoothing, smoothing + each threshold."""
+    return ["fused", "fused_smoothed", *(f"conf:{t:g}" for t in CONFIDENCE_GRID)]
+
+
+# ------------------------------------------------------------------- per-scan work (workers)
+_SEGMENTERS: dict[str, tuple[Segmenter, Segmenter | None]] = {}
+
+
+def _segmenters(plan: FusedPlan) -> tuple[Segmenter, Segmenter | None]:
+    """(featurising segmenter, base version's segmenter or None), built once per process."""
+    key = plan.digest()
+    if key not in _SEGMENTERS:
+        base = Segmenter.from_files(dict(plan.base_files)) if plan.base_files else None
+        _SEGMENTERS.clear()  # one plan at a time per process
+        _SEGMENTERS[key] = (geometric_segmenter(plan.profile, plan.q), base)
+    return _SEGMENTERS[key]
+
+
+def _load(item: ScanItem, plan: FusedPlan) -> LabelledScan:
+    seg, _ = _segmenters(plan)
+    scan, raw = item.load()
+    return prepare_scan(seg, scan, raw, item.name, plan.ontology,
+                        what=f"scan {item.name}")
+
+
+def labelled_stats(d: LabelledScan, pfs: Sequence[PointFeatures], masks: Sequence[
+        tuple[np.ndarray, np.ndarray]], digest: str, plan: FusedPlan) -> ScanStats:
+    """Pass-1 statistics of one featurised scan (``pfs``: its feature groupings; ``masks``:
+    the folds' (train, test) masks; ``digest``: its content key, seeding its row keys)."""
+    cfg = plan.cfg
+    n_sub = plan.n_subsets
+    member = np.full(len(d.scan), np.uint32(1 << (n_sub - 1)), dtype=np.uint32)
+    for k, (train, _) in enumerate(masks):
+        member[train] |= np.uint32(1 << k)
+    samples = []
+    for p, pf in enumerate(pfs):
+        known, lp = labelled_rows(pf, d.labels, cfg)
+        keys = row_keys(digest, cfg.seed, p, len(lp))
+        samples.append(RowSample.of_rows(cfg.max_rows_per_class, n_sub, pf.matrix[known],
+                                         lp[known], keys[known], member[pf.points[known]]))
+    sample = RowSample.empty(cfg.max_rows_per_class, n_sub, len(cfg.features)).merge(*samples)
+    valid = d.labels[d.features.valid]
+    ids, counts = np.unique(valid[valid != 0], return_counts=True)
+    entry = {"source": d.source, "points": len(d.scan),
+             "intensity_scale": d.features.intensity_scale, "organised": d.features.organised}
+    return ScanStats([entry], sample, {int(c): int(n) for c, n in zip(ids, counts, strict=True)},
+                     None)
+
+
+def extra_stats(d: LabelledScan, pfs: Sequence[PointFeatures], plan: FusedPlan) -> ScanStats:
+    """Pass-1 statistics of a scan of another recording that joins every training subset
+    (featurised by its own profile; never scored)."""
+    n = len(d.scan)
+    every = [(np.ones(n, dtype=bool), np.zeros(n, dtype=bool))] * plan.folds.n_folds
+    return labelled_stats(d, pfs, every, hashlib.sha256(d.source.encode()).hexdigest(), plan)
+
+
+def scan_stats(job: tuple[ScanItem, str], plan: FusedPlan) -> ScanStats | ScanFailure:
+    """Pass 1 of one (item, content key): see the module docstring."""
+    item, digest = job
+    try:
+        d = _load(item, plan)
+    except LidarSegError as exc:
+        return ScanFailure.of(item, exc)
+    cfg = plan.cfg
+    pfs = [compute_features(d.scan.xyz, d.features, d.features.grid, cfg.params, cfg.features,
+                            phase=p) for p in phases(d.features.grid, cfg.params)]
+    masks = plan.folds.masks(d.scan.xyz, item.recording)
+    stats = labelled_stats(d, pfs, masks, digest, plan)
+    _, base = _segmenters(plan)
+    if base is not None:
+        assert base.classifier is not None  # from_files always loads the mode table
+        # The base mode table was not fitted on these scans: its score on the pooled
+        # held-out parts is a held-out score, on exactly the points the fused model gets.
+        tests = np.logical_or.reduce([t for _, t in masks])
+        rho = reflectivity(d.features, base.alpha_model,
+                           float(np.deg2rad(plan.profile.alpha_max_deg)))
+        stats.base = ProtocolScorers(plan.profile.near_range_m, plan.semantickitti).add(
+            d.labels, predict_modes(base.classifier.table, d.features, rho), d.features.rng,
+            tests, d.truth)
+    return stats
+
+
+def scan_scores(job: tuple[ScanItem, str], plan: FusedPlan,
+                models: Sequence[FusedMLPClassifier | None]) -> ScanScores | ScanFailure:
+    """Pass 2 of one (item, content key): every fold's model on its held-out part."""
+    item, _ = job
+    try:
+        d = _load(item, plan)
+    except LidarSegError as exc:
+        return ScanFailure.of(item, exc)
+    cfg = plan.cfg
+    served = phases(d.features.grid, cfg.params)[0]
+    pf = compute_features(d.scan.xyz, d.features, d.features.grid, cfg.params, cfg.features,
+                          phase=served)
+    masks = plan.folds.masks(d.scan.xyz, item.recording)
+    return score_scan(d, pf, masks, models, plan)
+
+
+def score_scan(d: LabelledScan, pf: PointFeatures, masks: Sequence[tuple[np.ndarray, np.ndarray]],
+               models: Sequence[FusedMLPClassifier | None], plan: FusedPlan) -> ScanScores:
+    """Confusion counts of one featurised scan (served grouping ``pf``) under every fold
+    model on that fold's test mask (a fold without a model, or without test points, adds
+    nothing)."""
+    near, sk = plan.profile.near_range_m, plan.semantickitti
+    scores = ScanScores({k: ProtocolScorers(near, sk) for k in score_keys()})
+    rng = d.features.rng
+    for model, (_, test) in zip(models, masks, strict=True):
+        if model is None or not test.any():
+            continue
+        logits = model.predict_logits(pf.matrix)
+        classes = tuple(int(c) for c in model.classes_)
+        raw = smooth_labels(logits, pf, classes, SmoothingParams(0))
+        scores.scorers["fused"].add(d.labels, raw, rng, test, d.truth)
+        lab = smooth_labels(logits, pf, classes, plan.cfg.smoothing)
+        scores.scorers["fused_smoothed"].add(d.labels, lab, rng, test, d.truth)
+        conf = point_confidence(logits, pf)
+        for t in CONFIDENCE_GRID:
+            with np.errstate(invalid="ignore"):
+                low = np.where(conf < t, 0, lab).astype(np.uint32)
+            scores.scorers[f"conf:{t:g}"].add(d.labels, low, rng, test, d.truth)
+    return scores
+
+
+# ------------------------------------------------------------------- the fit (client)
+@dataclass
+class FusedFit:
+    """A streamed fused fit: the shipped model, the validation entries, what it was fitted on."""
+
+    model: FusedMLPClassifier | None
+    validation: dict[str, Any]
+    stats: ScanStats
+    skipped: list[ScanFailure] = field(default_factory=list)
+    scans: int = 0
+    cache_hits: int = 0
+    where: str = "in-process"
+    fit_seconds: float = 0.0
+
+
+def _run_pass(
+    fn: Callable[..., Any], jobs: Sequence[tuple[ScanItem, str]], mapper: ScanMapper,
+    cache: FitCache | None, key_of: Callable[[str], str], decode: Callable[[dict[str, Any]], Any],
+    consume: Callable[[int, Any], object], progress: Progress[Any] | None, what: str,
+    skip_bad: bool, **shared: Any,
+) -> list[tuple[int, ScanFailure]]:
+    """Run ``fn`` over the jobs not in ``cache`` and hand every good result (cached ones
+    included) to ``consume(index, result)`` as it arrives, so nothing accumulates; returns
+    (index, failure) of the bad ones. Without ``skip_bad`` the first bad scan stops the pass
+    (the rest of its work is cancelled) with the scan's error."""
+    todo: list[int] = []
+    for i, (_, content) in enumerate(jobs):
+        hit = cache.get(key_of(content)) if cache is not None else None
+        if hit is not None:
+            consume(i, decode(hit))
+        else:
+            todo.append(i)
+    failures: list[tuple[int, ScanFailure]] = []
+    gen = mapper.map(fn, [jobs[i] for i in todo], **shared)
+    results = progress(gen, len(todo), what) if progress is not None and todo else gen
+    try:
+        for j, res in results:
+            i = todo[j]
+            if isinstance(res, ScanFailure):
+                if not skip_bad:
+                    raise res.error()
+                failures.append((i, res))
+                continue
+            if cache is not None:
+                cache.put(key_of(jobs[i][1]), res.to_arrays())
+            consume(i, res)
+    finally:
+        close = getattr(gen, "close", None)  # a stopped pass cancels the rest of its work
+        if close is not None:
+            close()
+    return failures
+
+
+class StatsMerger:
+    """Pass-1 statistics merged as they arrive (samples in batches: one sort per
+    :data:`MERGE_BATCH_ROWS` rows); entries put back in scan order at the end."""
+
+    def __init__(self, plan: FusedPlan) -> None:
+        cfg = plan.cfg
+        self.total = ScanStats([], RowSample.empty(cfg.max_rows_per_class, plan.n_subsets,
+                                                   len(cfg.features)), {},
+                               ProtocolScorers(plan.profile.near_range_m, plan.semantickitti)
+                               if plan.base_files else None)
+        self._entries: list[tuple[int, list[dict[str, Any]]]] = []
+        self._pending: list[RowSample] = []
+        self._rows = 0
+        self.count = 0
+
+    def add(self, i: int, s: ScanStats) -> None:
+        self._entries.append((i, s.entries))
+        s.entries = []
+        self.total.merge(s)
+        self._pending.append(s.sample)
+        self._rows += s.sample.y.size
+        self.count += 1
+        if self._rows >= MERGE_BATCH_ROWS:
+            self._flush()
+
+    def _flush(self) -> None:
+        self.total.sample.merge(*self._pending)
+        self._pending, self._rows = [], 0
+
+    def result(self) -> ScanStats:
+        self._flush()
+        self.total.entries = [e for _, es in sorted(self._entries, key=lambda t: t[0])
+                              for e in es]
+        return self.total
+
+
+def fit_subset(stats: ScanStats, s: int, cfg: FusedConfig,
+               allow_fewer: bool = False) -> FusedMLPClassifier | None:
+    """The fused model of subset ``s`` of the merged sample (``allow_fewer``: None instead of
+    an error when it has fewer than 2 learnable classes: a fold whose training part lacks
+    them scores nothing)."""
+    x, y = stats.sample.subset(s)
+    try:
+        return fit_fused_sample(x, y, stats.sample.seen_counts(s), cfg)
+    except InvalidParameter:
+        if allow_fewer:
+            return None
+        raise
+
+
+def fit_fused_streaming(
+    plan: FusedPlan,
+    items: Sequence[ScanItem],
+    *,
+    mapper: ScanMapper | None = None,
+    cache: FitCache | None = None,
+    skip_bad: bool = False,
+    extra: Sequence[tuple[LabelledScan, Sequence[PointFeatures]]] = (),
+    final: bool = True,
+    progress: Progress[Any] | None = None,
+) -> FusedFit:
+    """Fit and validate the fused model on ``items`` (see the module docstring).
+
+    Args:
+        plan: profile, features, model settings, folds (already :meth:`FoldSpec.across` the
+            items' recordings when wanted). items: the labelled scans.
+        mapper: where per-scan work runs (default in this process). cache: per-scan results
+            kept across runs. skip_bad: leave out scans that cannot be read (listed in
+            ``skipped``) instead of stopping with BadInput.
+        extra: (scan, feature groupings) of scans of other recordings, featurised by their
+            own profiles, added to every training subset (never scored).
+        final: also fit the shipped model on every row (False: validation only).
+    Raises:
+        BadInput: a bad scan (without ``skip_bad``), or no usable scan.
+        InvalidParameter: too few labelled classes to fit.
+    """
+    mapper = mapper or InProcessMapper()
+    jobs = [(it, it.content_key()) for it in items]
+    pdig = plan.digest()
+    hits0 = cache.hits if cache is not None else 0
+    merger = StatsMerger(plan)
+    bad = _run_pass(scan_stats, jobs, mapper, cache, lambda c: cache_key("stats", pdig, c),
+                    lambda a: ScanStats.from_arrays(a, plan), merger.add, progress,
+                    "featurise", skip_bad, plan=plan)
+    n_good = merger.count
+    if not n_good:
+        raise BadInput("none of the scans could be used: "
+                       + "; ".join(f.message for _, f in bad[:3]))
+    for i, (d, pfs) in enumerate(extra):
+        merger.add(len(jobs) + i, extra_stats(d, pfs, plan))
+    stats = merger.result()
+    k = plan.folds.n_folds
+    models = [fit_subset(stats, s, plan.cfg, allow_fewer=True) for s in range(k)]
+    mdig = hashlib.sha256("".join(m.weights_sha256() if m is not None else "-"
+                                  for m in models).encode()).hexdigest()
+    failed = {i for i, _ in bad}
+    good_jobs = [j for i, j in enumerate(jobs) if i not in failed]
+    scores = ScanScores({key: ProtocolScorers(plan.profile.near_range_m, plan.semantickitti)
+                         for key in score_keys()})
+    bad2 = _run_pass(scan_scores, good_jobs, mapper, cache,
+                     lambda c: cache_key("scores", pdig, mdig, c),
+                     lambda a: ScanScores.from_arrays(a, plan),
+                     lambda _i, sc: scores.merge(sc), progress, "score", skip_bad, plan=plan,
+                     models=models)
+    t0 = time.perf_counter()
+    model = fit_subset(stats, k, plan.cfg) if final else None
+    return FusedFit(model, fused_validation(scores, plan, len(extra)), stats,
+                    [f for _, f in bad + bad2], n_good,
+                    (cache.hits - hits0) if cache is not None else 0,
+                    getattr(mapper, "description", "in-process"), time.perf_counter() - t0)
+
+
+def fused_validation(scores: ScanScores, plan: FusedPlan, n_extra: int = 0) -> dict[str, Any]:
+    """The report's validation entry of the fused model (the keys fold validation used)."""
+    out = validation_header(plan.folds, plan.profile.near_range_m, plan.semantickitti,
+                            n_extra)
+    out.update({
+        "models": {
+            "fused": "fused intensity + geometry model, no smoothing",
+            "fused_smoothed": "fused model + neighbourhood smoothing (what 'fused' serves)",
+        },
+        "fused": scores.scorers["fused"].result(),
+        "fused_smoothed": scores.scorers["fused_smoothed"].result(),
+        "fused_confidence": {f"{t:g}": scores.scorers[f"conf:{t:g}"].result()
+                             for t in CONFIDENCE_GRID},
+    })
+    return out
+
+
+def fused_model_entry(
+    fit: FusedFit, cfg: FusedConfig, held_out: str
+) -> tuple[bytes, dict[str, Any]]:
+    """The shipped model of a fit as ONNX bytes (manifest with its held-out scores, under
+    ``held_out_<held_out>``) and the report's ``fused_model`` entry."""
+    model = fit.model
+    if model is None:
+        raise InvalidParameter("the fit was run without its final model (final=False)")
+    metrics = {key: fit.validation[key] for key in ("fused", "fused_smoothed")}
+    sources = [e["source"] for e in fit.stats.entries]
+    manifest = fused_manifest(model, cfg, training_data=sources,
+                              metrics={f"held_out_{held_out}": metrics})
+    entry = {
+        "architecture": manifest["architecture"],
+        "features": manifest["features"],
+        "class_ids": manifest["class_ids"],
+        "class_names": manifest["class_names"],
+        "smoothing": manifest["smoothing"],
+        "training": manifest["training"],
+        "training_data": sources,
+        # The scans' own labelled returns per class, then the rows the network was fitted on
+        # (every column grouping of a scan is a row of its own, then at most
+        # max_rows_per_class per class: a seeded bottom-k sample; classes under
+        # min_class_rows are not learned).
+        "labelled_points": {class_name(c): n for c, n in sorted(fit.stats.labelled.items())},
+        "training_rows": {class_name(int(c)): int(n)
+                          for c, n in zip(model.classes_, model.class_counts_, strict=True)},
+        "weights_sha256": manifest["weights_sha256"],
+        "fit_seconds": round(fit.fit_seconds, 1),
+    }
+    return model.to_onnx(manifest), entry
