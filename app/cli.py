@@ -344,6 +344,16 @@ def _progress(items: Sequence[Any], desc: str, *, enabled: bool,
     return tqdm(items, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
 
 
+def _progress_total(items: Any, total: int, desc: str) -> Any:
+    """A progress bar over an iterator of known length (on stderr; none without tqdm)."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return items
+    return tqdm(items, total=total, desc=desc, unit="scan", file=sys.stderr,
+                dynamic_ncols=True)
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from app.fitting.evaluate import evaluate_files
 
@@ -474,6 +484,69 @@ def _report_index(directory: Path, entries: Sequence[tuple[str, int]]) -> Path:
     return index
 
 
+def _fit_items(args: argparse.Namespace) -> list[Any]:
+    """Scan items of ``--scan``/``--labels`` pairs and ``--scans-dir`` (read where featurised)."""
+    from app.fitting.scans import ScanItem, folder_items
+
+    scans, labels = args.scan or [], args.labels or []
+    if len(scans) != len(labels):
+        raise InvalidParameter("give one --labels for every --scan, in the same order")
+    items = [ScanItem(s, "command line", s, lab) for s, lab in zip(scans, labels, strict=True)]
+    if args.scans_dir:
+        items += folder_items(Path(args.scans_dir),
+                              Path(args.labels_dir) if args.labels_dir else None)
+    if not items:
+        raise InvalidParameter("give --scan/--labels pairs or --scans-dir DIR")
+    return items
+
+
+def _fit_cache(args: argparse.Namespace) -> Any:
+    from app.fitting.fit_cache import FitCache
+
+    if args.no_cache:
+        return None
+    root = args.cache_dir or os.environ.get("LIDARSEG_FIT_CACHE") or str(
+        Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lidarseg" / "fit")
+    return FitCache(Path(root))
+
+
+def _fit_fused(args: argparse.Namespace, report_dir: Path | None, t0: float) -> int:
+    """``fit fused``: streamed scan by scan (bounded memory), on Dask with --workers or
+    --scheduler, resumable through the fit cache."""
+    from app.fitting.cluster import make_mapper
+    from app.fitting.scans import LoadedPairs
+
+    items = _fit_items(args)
+    svc = _service(args.store)
+    cache = _fit_cache(args)
+    mapper = make_mapper(args.workers, args.scheduler)
+    try:
+        print(f"fitting the {args.sensor} fused classifier on {len(items)} scans "
+              f"({mapper.description}"
+              + (f", cache {cache.root}" if cache is not None else ", no cache") + ")",
+              file=sys.stderr)
+        result = svc.calibrate_fused(
+            args.sensor, [], activate=args.activate, ontology=args.ontology, items=items,
+            mapper=mapper, cache=cache, skip_bad=args.skip_bad,
+            progress=lambda it, n, what: _progress_total(it, n, what))
+    finally:
+        mapper.close()
+    skipped = result.get("skipped") or []
+    print(f"published {args.sensor} version {result['version']} "
+          f"({'active' if result['active'] else 'not active'}) from {result['scans']} scans"
+          + (f" ({len(skipped)} skipped: {', '.join(skipped[:3])})" if skipped else "")
+          + f" in {time.perf_counter() - t0:.1f} s"
+          + (f", {cache.hits} per-scan results reused from the cache" if cache is not None
+             and cache.hits else "")
+          + f"; {_fold_miou(result['report'])}", file=sys.stderr)
+    if report_dir is not None:
+        good = [it for it in items if it.name not in set(skipped)]
+        _write_report(svc.store, args.sensor, int(result["version"]), report_dir,
+                      LoadedPairs(good))
+    print(json.dumps(result, indent=2, default=float))
+    return 0
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     from app.fitting import build_store
 
@@ -493,7 +566,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
                 _write_report(store, name, int(r["version"]), report_dir / name,
                               by_profile.get(name, []))
             _report_index(report_dir, [(n, int(r["version"])) for n, r in result.items()])
-    elif args.fit_cmd in ("modes", "fused"):
+    elif args.fit_cmd == "fused":
+        return _fit_fused(args, report_dir, t0)
+    elif args.fit_cmd == "modes":
         files = _label_pairs(args)
         pairs = _load_pairs(files)
         points = sum(len(scan) for scan, _ in pairs)
@@ -623,6 +698,21 @@ def build_parser() -> argparse.ArgumentParser:
         _labelled_scan_args(f)
         f.add_argument("--ontology", choices=("rellis", "semantickitti"), default="rellis",
                        help="the label files' ids (semantickitti: mapped to RELLIS-3D ids)")
+        if kind == "fused":
+            f.add_argument("--workers", type=int, default=None, metavar="N",
+                           help="featurise on a local Dask cluster of N worker processes "
+                           "(default: in this process)")
+            f.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                           help="featurise on an existing Dask cluster (its workers need "
+                           "lidarseg installed and the scan files at the same paths)")
+            f.add_argument("--cache-dir", default=None, metavar="DIR",
+                           help="per-scan results kept for a restarted fit (default "
+                           "$LIDARSEG_FIT_CACHE or ~/.cache/lidarseg/fit)")
+            f.add_argument("--no-cache", action="store_true",
+                           help="keep no per-scan results (a restarted fit starts over)")
+            f.add_argument("--skip-bad", action="store_true",
+                           help="leave out scans that cannot be read or whose labels do not "
+                           "fit (listed in the report) instead of stopping with exit 2")
     f = fit.add_parser("q", help="refit Q(r) of a Velodyne profile (new version)")
     f.add_argument("--sensor", default="velodyne-vlp32c")
     f.add_argument("--ouster-scan", action="append", required=True)

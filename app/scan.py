@@ -98,3 +98,28 @@ class Scan:
     def with_grid(self, grid: Grid | None) -> Scan:
         """The same points with another organisation (no copy of the arrays)."""
         return Scan(self.xyz, self.intensity, grid, self.extra)
+
+
+def mask_impossible_intensity(scan: Scan, limit: float) -> Scan:
+    """``scan`` with every intensity no sensor can report set to NaN (no copy when there is none).
+
+    Impossible values (negative, above ``limit``, NaN, inf) are data, not errors (SPEC): such
+    points get label 0 like no-return points. They must not reach the intensity-scale
+    detection, the routing or the fits: one -1 or 1e30 in a RELLIS-style raw/65535 scan would
+    otherwise make the whole scan look un-normalised and mislabel every other point, and a
+    1e30 return would be classified as the brightest class.
+
+    Args:
+        scan: intensity (N,) float32 in the file's units.
+        limit: the largest value a sensor can report in those units (> 0).
+    Returns:
+        The same scan, or a new one sharing ``xyz``/``grid``/``extra`` whose (N,) float32
+        intensity is NaN at the impossible values.
+    """
+    intensity = scan.intensity
+    with np.errstate(invalid="ignore"):
+        possible = (intensity >= 0) & (intensity <= np.float32(limit))
+    if possible.all():
+        return scan
+    clean = np.where(possible, intensity, np.float32(np.nan)).astype(np.float32, copy=False)
+    return Scan(scan.xyz, clean, scan.grid, scan.extra)

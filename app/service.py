@@ -21,8 +21,12 @@ from app.errors import (
     NotFound,
     PayloadTooLarge,
 )
+from app.fitting.cluster import ScanMapper
+from app.fitting.fit_cache import FitCache
+from app.fitting.fused_stream import Progress
 from app.fitting.profile_fit import FittedVersion
 from app.fitting.refit import refit_fused, refit_modes, refit_q
+from app.fitting.scans import ScanItem
 from app.formats._common import quoted
 from app.pipeline.routing import RoutingDecision, check_explicit, route
 from app.pipeline.segmenter import (
@@ -35,35 +39,10 @@ from app.pipeline.segmenter import (
 )
 from app.profiles import EgoBox, SensorProfile
 from app.registry import ProfileRegistry
-from app.scan import Scan
+from app.scan import Scan, mask_impossible_intensity
 from app.store import ModelStore, parse_version
 
 Labels = np.ndarray
-
-
-def mask_impossible_intensity(scan: Scan, limit: float) -> Scan:
-    """``scan`` with every intensity no sensor can report set to NaN (no copy when there is none).
-
-    Impossible values (negative, above ``limit``, NaN, inf) are data, not errors (SPEC): such
-    points get label 0 like no-return points. They must not reach the intensity-scale
-    detection, the routing or the fits: one -1 or 1e30 in a RELLIS-style raw/65535 scan would
-    otherwise make the whole scan look un-normalised and mislabel every other point, and a
-    1e30 return would be classified as the brightest class.
-
-    Args:
-        scan: intensity (N,) float32 in the file's units.
-        limit: the largest value a sensor can report in those units (> 0).
-    Returns:
-        The same scan, or a new one sharing ``xyz``/``grid``/``extra`` whose (N,) float32
-        intensity is NaN at the impossible values.
-    """
-    intensity = scan.intensity
-    with np.errstate(invalid="ignore"):
-        possible = (intensity >= 0) & (intensity <= np.float32(limit))
-    if possible.all():
-        return scan
-    clean = np.where(possible, intensity, np.float32(np.nan)).astype(np.float32, copy=False)
-    return Scan(scan.xyz, clean, scan.grid, scan.extra)
 
 
 def intensity_limit(profile: SensorProfile, intensity_scale: float | None) -> float:
@@ -212,22 +191,30 @@ class LidarSegService:
 
     def calibrate_fused(
         self, sensor: str, pairs: list[tuple[Scan, Labels]], *, activate: bool,
-        ontology: str = "rellis",
+        ontology: str = "rellis", items: Sequence[ScanItem] = (),
+        mapper: ScanMapper | None = None, cache: FitCache | None = None,
+        skip_bad: bool = False, progress: Progress[Any] | None = None,
     ) -> dict[str, Any]:
         """Refit ``sensor``'s fused intensity+geometry classifier from labelled scans (ids in
-        ``ontology``); publish a new version.
+        ``ontology``): uploaded ``pairs`` and/or scan files ``items``, streamed scan by scan
+        (``mapper``: where the per-scan work runs; ``cache``: resumable; ``skip_bad``: leave
+        out unreadable scans); publish a new version.
 
         The profile then selects whichever classifier (fused or mode table) validates better
-        on held-out blocks of the uploads; the answer says which.
+        on held-out parts of the scans; the answer says which.
         """
-        fitted, version = self._refit_from_pairs(
-            sensor, pairs, functools.partial(refit_fused, ontology=ontology), activate)
+        refit = functools.partial(refit_fused, ontology=ontology, items=items, mapper=mapper,
+                                  cache=cache, skip_bad=skip_bad, progress=progress)
+        fitted, version = self._refit_from_pairs(sensor, pairs, refit, activate,
+                                                 allow_empty=bool(items))
         return {
             "sensor": sensor,
             "version": version,
             "active": activate,
             "classifier": fitted.summary["classifier"],
             "validation": fitted.summary.get("validation"),
+            "scans": fitted.summary.get("scans"),
+            "skipped": fitted.summary.get("skipped", []),
             "report": fitted.report,
         }
 
@@ -237,8 +224,9 @@ class LidarSegService:
         pairs: list[tuple[Scan, Labels]],
         refit: Callable[[dict[str, bytes], list[tuple[Scan, Labels]]], FittedVersion],
         activate: bool,
+        allow_empty: bool = False,
     ) -> tuple[FittedVersion, int]:
-        if not pairs:
+        if not pairs and not allow_empty:
             raise InvalidParameter("upload at least one pair of 'scan' and 'labels' parts")
         base = self._base_files(sensor)
         limit = SensorProfile.model_validate_json(base[PROFILE_FILE]).max_raw_intensity

@@ -23,7 +23,7 @@ from tests.conftest import DATA_DIR, REPO, require
 STORE = REPO / "model_store"
 REFRESH = "run `make model-store` and commit model_store/"
 #: Report keys that measure the machine, not the fit.
-TIMINGS = {"fit_seconds"}
+TIMINGS = {"fit_seconds", "stage_seconds"}
 #: The environment `make model-store` fits in (see the Makefile's FIT_ENV).
 FIT_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 

@@ -99,7 +99,8 @@ class DaskMapper:
 
         if not items:
             return
-        scattered = {k: self.client.scatter(v, broadcast=True, hash=False)
+        # One future per argument (a list scattered as it is would become a list of futures).
+        scattered = {k: self.client.scatter([v], broadcast=True, hash=False)[0]
                      for k, v in shared.items()}
         futures = self.client.map(fn, list(items), pure=False, **scattered)
         index = {f.key: i for i, f in enumerate(futures)}

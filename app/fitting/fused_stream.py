@@ -67,6 +67,7 @@ from app.pipeline.fused import SmoothingParams, point_confidence, smooth_labels
 from app.pipeline.segmenter import PROFILE_FILE, Q_FILE, Segmenter
 from app.profiles import QModel, SensorProfile
 from app.reports.ontology import class_name
+from app.scan import mask_impossible_intensity
 
 T = TypeVar("T")
 Progress = Callable[[Iterable[T], int, str], Iterable[T]]
@@ -220,6 +221,8 @@ def _segmenters(plan: FusedPlan) -> tuple[Segmenter, Segmenter | None]:
 def _load(item: ScanItem, plan: FusedPlan) -> LabelledScan:
     seg, _ = _segmenters(plan)
     scan, raw = item.load()
+    # Intensities no sensor reports never reach a fit (as the service masks them).
+    scan = mask_impossible_intensity(scan, plan.profile.max_raw_intensity)
     return prepare_scan(seg, scan, raw, item.name, plan.ontology,
                         what=f"scan {item.name}")
 
@@ -305,21 +308,25 @@ def score_scan(d: LabelledScan, pf: PointFeatures, masks: Sequence[tuple[np.ndar
     nothing)."""
     near, sk = plan.profile.near_range_m, plan.semantickitti
     scores = ScanScores({k: ProtocolScorers(near, sk) for k in score_keys()})
-    rng = d.features.rng
     for model, (_, test) in zip(models, masks, strict=True):
-        if model is None or not test.any():
+        idx = np.flatnonzero(test)
+        if model is None or not idx.size:
             continue
+        # Scored on the held-out points only (1/K of the scan): the counting is most of
+        # the work otherwise.
+        gt, rng = d.labels[idx], d.features.rng[idx]
+        truth = d.truth[idx] if d.truth is not None else None
         logits = model.predict_logits(pf.matrix)
         classes = tuple(int(c) for c in model.classes_)
-        raw = smooth_labels(logits, pf, classes, SmoothingParams(0))
-        scores.scorers["fused"].add(d.labels, raw, rng, test, d.truth)
-        lab = smooth_labels(logits, pf, classes, plan.cfg.smoothing)
-        scores.scorers["fused_smoothed"].add(d.labels, lab, rng, test, d.truth)
-        conf = point_confidence(logits, pf)
+        raw = smooth_labels(logits, pf, classes, SmoothingParams(0))[idx]
+        scores.scorers["fused"].add(gt, raw, rng, None, truth)
+        lab = smooth_labels(logits, pf, classes, plan.cfg.smoothing)[idx]
+        scores.scorers["fused_smoothed"].add(gt, lab, rng, None, truth)
+        conf = point_confidence(logits, pf)[idx]
         for t in CONFIDENCE_GRID:
             with np.errstate(invalid="ignore"):
                 low = np.where(conf < t, 0, lab).astype(np.uint32)
-            scores.scorers[f"conf:{t:g}"].add(d.labels, low, rng, test, d.truth)
+            scores.scorers[f"conf:{t:g}"].add(gt, low, rng, None, truth)
     return scores
 
 
@@ -336,6 +343,8 @@ class FusedFit:
     cache_hits: int = 0
     where: str = "in-process"
     fit_seconds: float = 0.0
+    #: Wall seconds of each stage: featurise (pass 1), fit (fold and final models), score.
+    timing_s: dict[str, float] = field(default_factory=dict)
 
 
 def _run_pass(
@@ -412,18 +421,18 @@ class StatsMerger:
         return self.total
 
 
-def fit_subset(stats: ScanStats, s: int, cfg: FusedConfig,
-               allow_fewer: bool = False) -> FusedMLPClassifier | None:
-    """The fused model of subset ``s`` of the merged sample (``allow_fewer``: None instead of
-    an error when it has fewer than 2 learnable classes: a fold whose training part lacks
-    them scores nothing)."""
-    x, y = stats.sample.subset(s)
+def fit_subset(s: int, sample: RowSample, cfg: FusedConfig) -> FusedMLPClassifier | str:
+    """The fused model of subset ``s`` of a merged sample, or the reason it cannot be fitted
+    (fewer than 2 learnable classes). Single-threaded BLAS, so the bytes are the same in this
+    process and on any worker."""
+    from threadpoolctl import threadpool_limits
+
+    x, y = sample.subset(s)
     try:
-        return fit_fused_sample(x, y, stats.sample.seen_counts(s), cfg)
-    except InvalidParameter:
-        if allow_fewer:
-            return None
-        raise
+        with threadpool_limits(1):
+            return fit_fused_sample(x, y, sample.seen_counts(s), cfg)
+    except InvalidParameter as exc:
+        return str(exc)
 
 
 def fit_fused_streaming(
@@ -457,6 +466,7 @@ def fit_fused_streaming(
     pdig = plan.digest()
     hits0 = cache.hits if cache is not None else 0
     merger = StatsMerger(plan)
+    t_start = time.perf_counter()
     bad = _run_pass(scan_stats, jobs, mapper, cache, lambda c: cache_key("stats", pdig, c),
                     lambda a: ScanStats.from_arrays(a, plan), merger.add, progress,
                     "featurise", skip_bad, plan=plan)
@@ -467,8 +477,22 @@ def fit_fused_streaming(
     for i, (d, pfs) in enumerate(extra):
         merger.add(len(jobs) + i, extra_stats(d, pfs, plan))
     stats = merger.result()
+    t_featurised = time.perf_counter()
     k = plan.folds.n_folds
-    models = [fit_subset(stats, s, plan.cfg, allow_fewer=True) for s in range(k)]
+    # The fold models and the shipped one, spread like the scans (a fold whose training
+    # part lacks two learnable classes scores nothing).
+    t0 = time.perf_counter()
+    fitted = dict(mapper.map(fit_subset, list(range(k + 1 if final else k)),
+                             sample=stats.sample, cfg=plan.cfg))
+    fit_seconds = time.perf_counter() - t0
+    models = [m if isinstance(m, FusedMLPClassifier) else None
+              for m in (fitted[s] for s in range(k))]
+    model: FusedMLPClassifier | None = None
+    if final:
+        last = fitted[k]
+        if not isinstance(last, FusedMLPClassifier):
+            raise InvalidParameter(str(last))
+        model = last
     mdig = hashlib.sha256("".join(m.weights_sha256() if m is not None else "-"
                                   for m in models).encode()).hexdigest()
     failed = {i for i, _ in bad}
@@ -480,12 +504,12 @@ def fit_fused_streaming(
                      lambda a: ScanScores.from_arrays(a, plan),
                      lambda _i, sc: scores.merge(sc), progress, "score", skip_bad, plan=plan,
                      models=models)
-    t0 = time.perf_counter()
-    model = fit_subset(stats, k, plan.cfg) if final else None
     return FusedFit(model, fused_validation(scores, plan, len(extra)), stats,
                     [f for _, f in bad + bad2], n_good,
                     (cache.hits - hits0) if cache is not None else 0,
-                    getattr(mapper, "description", "in-process"), time.perf_counter() - t0)
+                    getattr(mapper, "description", "in-process"), fit_seconds,
+                    {"featurise": round(t_featurised - t_start, 2), "fit": round(fit_seconds, 2),
+                     "score": round(time.perf_counter() - t0 - fit_seconds, 2)})
 
 
 def fused_validation(scores: ScanScores, plan: FusedPlan, n_extra: int = 0) -> dict[str, Any]:

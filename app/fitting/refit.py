@@ -161,6 +161,8 @@ def refit_fused(
         "validation": validation,
         "fit_seconds": round(time.perf_counter() - t0, 1),
     }
+    report["streaming"] = {"scans": fit.scans, "where": fit.where,
+                           "cache_hits": fit.cache_hits, "stage_seconds": fit.timing_s}
     if fit.skipped:
         report["skipped"] = [{"scan": f.name, "reason": f.message} for f in fit.skipped]
     files[REPORT_FILE] = json.dumps(report, indent=2, default=float).encode()

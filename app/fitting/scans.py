@@ -10,9 +10,10 @@ recordings (or, within a single recording, across held-out blocks).
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import overload
 
 import numpy as np
 
@@ -117,3 +118,30 @@ def folder_items(folder: Path, labels_dir: Path | None = None) -> list[ScanItem]
         raise BadInput(f"no scan files ({', '.join(SCAN_SUFFIXES)}) in {folder} or its "
                        "sub-folders")
     return items
+
+
+class LoadedPairs(Sequence[tuple[Scan, np.ndarray]]):
+    """(scan, labels) of items, read when asked for: a report over thousands of scans holds
+    one at a time."""
+
+    def __init__(self, items: Sequence[ScanItem]) -> None:
+        self.items = list(items)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    @overload
+    def __getitem__(self, i: int) -> tuple[Scan, np.ndarray]: ...
+
+    @overload
+    def __getitem__(self, i: slice) -> list[tuple[Scan, np.ndarray]]: ...
+
+    def __getitem__(self, i: int | slice) -> tuple[Scan, np.ndarray] | list[
+            tuple[Scan, np.ndarray]]:
+        if isinstance(i, slice):
+            return [it.load() for it in self.items[i]]
+        return self.items[i].load()
+
+    def __iter__(self) -> Iterator[tuple[Scan, np.ndarray]]:
+        for it in self.items:
+            yield it.load()

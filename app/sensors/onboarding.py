@@ -99,7 +99,7 @@ def _fitted_q(reference: SensorProfile, profile: SensorProfile, pairs: Sequence[
     # Imported here: the fitting stack (ONNX training among it) is only needed with pairs.
     from app.fitting.qr import QFitter
     from app.fitting.refit import fit_q
-    from app.service import mask_impossible_intensity
+    from app.scan import mask_impossible_intensity
 
     # The same masking /calibrate/q applies: intensities no sensor reports never reach a fit.
     sets = [(mask_impossible_intensity(ref_scan, reference.max_raw_intensity), ref_labels,
