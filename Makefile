@@ -12,7 +12,7 @@ SYSTEM_LIBS := libusb-1.0-0 libgl1 libgomp1 libegl1
 TEST_SYSTEM_PKGS := chromium fonts-dejavu-core
 
 .PHONY: bootstrap system-deps build-deps apt-packages test-system-deps venv install install-test serve test lint typecheck \
-        model-store feature-audit bench soak screenshots clean docker-build docker-check
+        model-store feature-audit bench bench-fit soak screenshots clean docker-build docker-check
 
 # Installs the Debian packages named in $(1) that are missing (root or sudo).
 define apt_install
@@ -102,6 +102,11 @@ feature-audit: install-test
 
 bench: install-test
 	$(PY) -m bench.run --data $(DATA) --out bench/results.json
+
+# Streamed fused fits on 16 and 128 labelled scans (rotated copies of the real ones): peak RSS,
+# scans per second on one core, 2 Dask workers against 1 (~10 minutes); bench/fit_results.json.
+bench-fit: install-test
+	$(PY) -m bench.fit_bench --data $(DATA) --store $(STORE) --out bench/fit_results.json
 
 # No Docker engine runs on the development machines: docker-check validates the container files
 # (structure, Makefile/Dockerfile drift, nginx config) without one; docker-build needs an engine.

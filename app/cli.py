@@ -380,39 +380,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _label_pairs(args: argparse.Namespace) -> list[tuple[str, str]]:
-    """(scan, labels) file pairs from ``--scan``/``--labels`` and ``--scans-dir``."""
-    scans, labels = args.scan or [], args.labels or []
-    if len(scans) != len(labels):
-        raise InvalidParameter("give one --labels for every --scan, in the same order")
-    pairs = list(zip(scans, labels, strict=True))
-    if args.scans_dir:
-        folder = Path(args.scans_dir)
-        if not folder.is_dir():
-            raise BadInput(f"--scans-dir {folder} is not a folder")
-        label_dir = Path(args.labels_dir) if args.labels_dir else folder
-        for scan in _scan_files(folder):
-            lab = label_dir / (scan.stem + ".label")
-            if not lab.is_file():
-                raise BadInput(f"no labels {lab} for scan {scan}: put <name>.label beside each "
-                               "scan or name their folder with --labels-dir")
-            pairs.append((str(scan), str(lab)))
-    if not pairs:
-        raise InvalidParameter("give --scan/--labels pairs or --scans-dir DIR")
-    return pairs
-
-
-def _load_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[Any, np.ndarray]]:
-    """Read every (scan, labels) pair (label counts checked), with a progress bar for many."""
-    from app.formats import read_labels, read_scan
-
-    out = []
-    for scan_path, label_path in _progress(pairs, "read", enabled=len(pairs) > 1):
-        scan = read_scan(scan_path)
-        out.append((scan, read_labels(label_path, n_points=len(scan))))
-    return out
-
-
 def _fold_miou(report: dict[str, Any]) -> str:
     """The paper-protocol held-out-block mIoU(s) of a fit report, for the summary line."""
     val = report.get("validation")
@@ -510,9 +477,9 @@ def _fit_cache(args: argparse.Namespace) -> Any:
     return FitCache(Path(root))
 
 
-def _fit_fused(args: argparse.Namespace, report_dir: Path | None, t0: float) -> int:
-    """``fit fused``: streamed scan by scan (bounded memory), on Dask with --workers or
-    --scheduler, resumable through the fit cache."""
+def _fit_streamed(args: argparse.Namespace, report_dir: Path | None, t0: float) -> int:
+    """``fit modes`` / ``fit fused``: streamed scan by scan (bounded memory), on Dask with
+    --workers or --scheduler, resumable through the fit cache."""
     from app.fitting.cluster import make_mapper
     from app.fitting.scans import LoadedPairs
 
@@ -521,11 +488,13 @@ def _fit_fused(args: argparse.Namespace, report_dir: Path | None, t0: float) -> 
     cache = _fit_cache(args)
     mapper = make_mapper(args.workers, args.scheduler)
     try:
-        print(f"fitting the {args.sensor} fused classifier on {len(items)} scans "
+        what = "mode table" if args.fit_cmd == "modes" else "fused classifier"
+        refit = svc.calibrate_modes if args.fit_cmd == "modes" else svc.calibrate_fused
+        print(f"fitting the {args.sensor} {what} on {len(items)} scans "
               f"({mapper.description}"
               + (f", cache {cache.root}" if cache is not None else ", no cache") + ")",
               file=sys.stderr)
-        result = svc.calibrate_fused(
+        result = refit(
             args.sensor, [], activate=args.activate, ontology=args.ontology, items=items,
             mapper=mapper, cache=cache, skip_bad=args.skip_bad,
             progress=lambda it, n, what: _progress_total(it, n, what))
@@ -566,24 +535,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
                 _write_report(store, name, int(r["version"]), report_dir / name,
                               by_profile.get(name, []))
             _report_index(report_dir, [(n, int(r["version"])) for n, r in result.items()])
-    elif args.fit_cmd == "fused":
-        return _fit_fused(args, report_dir, t0)
-    elif args.fit_cmd == "modes":
-        files = _label_pairs(args)
-        pairs = _load_pairs(files)
-        points = sum(len(scan) for scan, _ in pairs)
-        svc = _service(args.store)
-        what = "mode table" if args.fit_cmd == "modes" else "fused classifier"
-        print(f"fitting the {args.sensor} {what} on {len(pairs)} scans ({points:,} points)",
-              file=sys.stderr)
-        refit = svc.calibrate_modes if args.fit_cmd == "modes" else svc.calibrate_fused
-        result = refit(args.sensor, pairs, activate=args.activate, ontology=args.ontology)
-        print(f"published {args.sensor} version {result['version']} "
-              f"({'active' if result['active'] else 'not active'}) from {len(pairs)} scans in "
-              f"{time.perf_counter() - t0:.1f} s; {_fold_miou(result['report'])}",
-              file=sys.stderr)
-        if report_dir is not None:
-            _write_report(svc.store, args.sensor, int(result["version"]), report_dir, pairs)
+    elif args.fit_cmd in ("modes", "fused"):
+        return _fit_streamed(args, report_dir, t0)
     else:
         svc = _service(args.store)
         sets = build_store.load_q_sets(
@@ -698,21 +651,20 @@ def build_parser() -> argparse.ArgumentParser:
         _labelled_scan_args(f)
         f.add_argument("--ontology", choices=("rellis", "semantickitti"), default="rellis",
                        help="the label files' ids (semantickitti: mapped to RELLIS-3D ids)")
-        if kind == "fused":
-            f.add_argument("--workers", type=int, default=None, metavar="N",
-                           help="featurise on a local Dask cluster of N worker processes "
-                           "(default: in this process)")
-            f.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                           help="featurise on an existing Dask cluster (its workers need "
-                           "lidarseg installed and the scan files at the same paths)")
-            f.add_argument("--cache-dir", default=None, metavar="DIR",
-                           help="per-scan results kept for a restarted fit (default "
-                           "$LIDARSEG_FIT_CACHE or ~/.cache/lidarseg/fit)")
-            f.add_argument("--no-cache", action="store_true",
-                           help="keep no per-scan results (a restarted fit starts over)")
-            f.add_argument("--skip-bad", action="store_true",
-                           help="leave out scans that cannot be read or whose labels do not "
-                           "fit (listed in the report) instead of stopping with exit 2")
+        f.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="featurise on a local Dask cluster of N worker processes "
+                       "(default: in this process)")
+        f.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                       help="featurise on an existing Dask cluster (its workers need "
+                       "lidarseg installed and the scan files at the same paths)")
+        f.add_argument("--cache-dir", default=None, metavar="DIR",
+                       help="per-scan results kept for a restarted fit (default "
+                       "$LIDARSEG_FIT_CACHE or ~/.cache/lidarseg/fit)")
+        f.add_argument("--no-cache", action="store_true",
+                       help="keep no per-scan results (a restarted fit starts over)")
+        f.add_argument("--skip-bad", action="store_true",
+                       help="leave out scans that cannot be read or whose labels do not "
+                       "fit (listed in the report) instead of stopping with exit 2")
     f = fit.add_parser("q", help="refit Q(r) of a Velodyne profile (new version)")
     f.add_argument("--sensor", default="velodyne-vlp32c")
     f.add_argument("--ouster-scan", action="append", required=True)

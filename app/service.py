@@ -175,17 +175,24 @@ class LidarSegService:
 
     def calibrate_modes(
         self, sensor: str, pairs: list[tuple[Scan, Labels]], *, activate: bool,
-        ontology: str = "rellis",
+        ontology: str = "rellis", items: Sequence[ScanItem] = (),
+        mapper: ScanMapper | None = None, cache: FitCache | None = None,
+        skip_bad: bool = False, progress: Progress[Any] | None = None,
     ) -> dict[str, Any]:
         """Refit ``sensor``'s mode table from labelled scans (ids in ``ontology``:
-        ``"rellis"`` or ``"semantickitti"``); publish a new version."""
-        fitted, version = self._refit_from_pairs(
-            sensor, pairs, functools.partial(refit_modes, ontology=ontology), activate)
+        ``"rellis"`` or ``"semantickitti"``): uploaded ``pairs`` and/or scan files ``items``,
+        streamed scan by scan like :meth:`calibrate_fused`; publish a new version."""
+        refit = functools.partial(refit_modes, ontology=ontology, items=items, mapper=mapper,
+                                  cache=cache, skip_bad=skip_bad, progress=progress)
+        fitted, version = self._refit_from_pairs(sensor, pairs, refit, activate,
+                                                 allow_empty=bool(items))
         return {
             "sensor": sensor,
             "version": version,
             "active": activate,
             "modes": fitted.summary["modes"],
+            "scans": fitted.summary.get("scans"),
+            "skipped": fitted.summary.get("skipped", []),
             "report": fitted.report,
         }
 

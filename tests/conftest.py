@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -34,3 +35,10 @@ def rellis_vlp() -> tuple[Path, Path]:
     """(scan, vel2os1.yaml) of the unlabelled RELLIS-3D VLP-32C scan; skips when absent."""
     require(RELLIS_VLP_SCAN, RELLIS_VEL2OS1)
     return RELLIS_VLP_SCAN, RELLIS_VEL2OS1
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _fit_cache_in_a_temporary_folder(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """``lidarseg fit`` keeps per-scan results in a cache (default ~/.cache/lidarseg/fit):
+    tests write only to temporary folders."""
+    os.environ["LIDARSEG_FIT_CACHE"] = str(tmp_path_factory.mktemp("fit-cache"))

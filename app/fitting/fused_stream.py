@@ -29,7 +29,7 @@ import json
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -205,10 +205,27 @@ def score_keys() -> list[str]:
 
 
 # ------------------------------------------------------------------- per-scan work (workers)
+class ScanPlan(Protocol):
+    """What every streamed fit's plan says about how a scan is read and cut."""
+
+    @property
+    def profile(self) -> SensorProfile: ...
+    @property
+    def q(self) -> QModel | None: ...
+    @property
+    def folds(self) -> FoldSpec: ...
+    @property
+    def ontology(self) -> str: ...
+    @property
+    def base_files(self) -> Mapping[str, bytes] | None: ...
+
+    def digest(self) -> str: ...
+
+
 _SEGMENTERS: dict[str, tuple[Segmenter, Segmenter | None]] = {}
 
 
-def _segmenters(plan: FusedPlan) -> tuple[Segmenter, Segmenter | None]:
+def _segmenters(plan: ScanPlan) -> tuple[Segmenter, Segmenter | None]:
     """(featurising segmenter, base version's segmenter or None), built once per process."""
     key = plan.digest()
     if key not in _SEGMENTERS:
@@ -218,7 +235,8 @@ def _segmenters(plan: FusedPlan) -> tuple[Segmenter, Segmenter | None]:
     return _SEGMENTERS[key]
 
 
-def _load(item: ScanItem, plan: FusedPlan) -> LabelledScan:
+def load_scan(item: ScanItem, plan: ScanPlan) -> LabelledScan:
+    """Read and featurise one item as ``plan`` says (in a worker or here)."""
     seg, _ = _segmenters(plan)
     scan, raw = item.load()
     # Intensities no sensor reports never reach a fit (as the service masks them).
@@ -263,7 +281,7 @@ def scan_stats(job: tuple[ScanItem, str], plan: FusedPlan) -> ScanStats | ScanFa
     """Pass 1 of one (item, content key): see the module docstring."""
     item, digest = job
     try:
-        d = _load(item, plan)
+        d = load_scan(item, plan)
     except LidarSegError as exc:
         return ScanFailure.of(item, exc)
     cfg = plan.cfg
@@ -290,7 +308,7 @@ def scan_scores(job: tuple[ScanItem, str], plan: FusedPlan,
     """Pass 2 of one (item, content key): every fold's model on its held-out part."""
     item, _ = job
     try:
-        d = _load(item, plan)
+        d = load_scan(item, plan)
     except LidarSegError as exc:
         return ScanFailure.of(item, exc)
     cfg = plan.cfg
@@ -347,7 +365,7 @@ class FusedFit:
     timing_s: dict[str, float] = field(default_factory=dict)
 
 
-def _run_pass(
+def run_pass(
     fn: Callable[..., Any], jobs: Sequence[tuple[ScanItem, str]], mapper: ScanMapper,
     cache: FitCache | None, key_of: Callable[[str], str], decode: Callable[[dict[str, Any]], Any],
     consume: Callable[[int, Any], object], progress: Progress[Any] | None, what: str,
@@ -467,7 +485,7 @@ def fit_fused_streaming(
     hits0 = cache.hits if cache is not None else 0
     merger = StatsMerger(plan)
     t_start = time.perf_counter()
-    bad = _run_pass(scan_stats, jobs, mapper, cache, lambda c: cache_key("stats", pdig, c),
+    bad = run_pass(scan_stats, jobs, mapper, cache, lambda c: cache_key("stats", pdig, c),
                     lambda a: ScanStats.from_arrays(a, plan), merger.add, progress,
                     "featurise", skip_bad, plan=plan)
     n_good = merger.count
@@ -499,7 +517,7 @@ def fit_fused_streaming(
     good_jobs = [j for i, j in enumerate(jobs) if i not in failed]
     scores = ScanScores({key: ProtocolScorers(plan.profile.near_range_m, plan.semantickitti)
                          for key in score_keys()})
-    bad2 = _run_pass(scan_scores, good_jobs, mapper, cache,
+    bad2 = run_pass(scan_scores, good_jobs, mapper, cache,
                      lambda c: cache_key("scores", pdig, mdig, c),
                      lambda a: ScanScores.from_arrays(a, plan),
                      lambda _i, sc: scores.merge(sc), progress, "score", skip_bad, plan=plan,

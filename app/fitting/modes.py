@@ -174,6 +174,20 @@ class ModeTableFitter:
         _ = self.table_
         return self
 
+    @classmethod
+    def from_histograms(cls, hist: ClassHistograms, *, range_filtered: bool = True,
+                        **params: Any) -> ModeTableFitter:
+        """A fitter holding ``hist`` (e.g. merged elsewhere, or read back from a cache);
+        ``params`` as the constructor's, ``hist`` built with the same edges and classes."""
+        f = cls(**params)
+        expect = f._new_histograms()
+        if tuple(hist.class_ids) != tuple(expect.class_ids) or not np.array_equal(
+                hist.edges, expect.edges):
+            raise InvalidParameter("the histograms were built with other bins or classes")
+        f._hist = hist
+        f._range_filtered = range_filtered
+        return f
+
     def merge(self, other: ModeTableFitter) -> ModeTableFitter:
         """Add another fitter's histograms (built with the same settings) to this one."""
         if other._hist is None:

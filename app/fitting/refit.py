@@ -23,18 +23,17 @@ from app.fitting.fused_stream import (
     Progress,
     fit_fused_streaming,
     fused_model_entry,
+    load_scan,
 )
 from app.fitting.fused_train import FusedConfig
-from app.fitting.labelled import BLOCKS, FoldSpec, LabelledScan, prepare, reflectivity
+from app.fitting.labelled import BLOCKS, FoldSpec, LabelledScan, reflectivity
+from app.fitting.modes_stream import ModesPlan, fit_modes_streaming
 from app.fitting.profile_fit import (
     FittedVersion,
     Selection,
-    _class_stats,
     _modes_summary,
     _select_classifier,
-    fit_modes,
     select_min_confidence,
-    validate_folds,
 )
 from app.fitting.protocols import ProtocolScorers
 from app.fitting.qr import QFitter
@@ -55,42 +54,61 @@ from app.profiles import SensorProfile
 from app.reports.stats import collect_plot_data, plot_data_for_version
 from app.scan import Scan
 
+#: Scans the report's plots of a mode-table refit are drawn from (the first ones, in order):
+#: the plots show the distributions, the fit and its validation use every scan.
+PLOT_SCANS = 4
+
 
 def refit_modes(
-    base_files: dict[str, bytes], pairs: Sequence[tuple[Scan, np.ndarray]],
-    *, sources: Sequence[str] = (), folds: FoldSpec = BLOCKS, ontology: str = "rellis",
+    base_files: dict[str, bytes], pairs: Sequence[tuple[Scan, np.ndarray]] = (),
+    *, sources: Sequence[str] = (), items: Sequence[ScanItem] = (), folds: FoldSpec = BLOCKS,
+    ontology: str = "rellis", mapper: ScanMapper | None = None, cache: FitCache | None = None,
+    skip_bad: bool = False, progress: Progress[Any] | None = None,
 ) -> FittedVersion:
     """A new version with the base version's α model and a mode table refitted on ``pairs``
-    (labels in ``ontology``: ``"rellis"`` or ``"semantickitti"``)."""
+    (uploads) and/or ``items`` (scan files), streamed scan by scan
+    (:func:`app.fitting.modes_stream.fit_modes_streaming`); labels in ``ontology``:
+    ``"rellis"`` or ``"semantickitti"``."""
     base = Segmenter.from_files(base_files)
     profile = base.profile
-    data = prepare(profile, pairs, sources, q=base.q, ontology=ontology)
-    alpha_max = float(np.deg2rad(profile.alpha_max_deg))
-    rhos = [reflectivity(d.features, base.alpha_model, alpha_max) for d in data]
-    everything = [np.ones(len(d.scan), dtype=bool) for d in data]
-    table = fit_modes(data, rhos, everything)
-    validation = validate_folds(data, profile, None, fixed_alpha=base.alpha_model,
-                                folds=folds)
+    items = list(items) + uploaded_items(pairs, sources)
+    plan = ModesPlan(profile, base.q, folds.across([it.recording for it in items]), ontology,
+                     base_files)
+    fit = fit_modes_streaming(plan, items, mapper=mapper, cache=cache, skip_bad=skip_bad,
+                              progress=progress)
+    table = fit.table
     report = {
         "profile": profile.name,
         "kind": "mode table refit (alpha model kept from the base version)",
         "classifier": profile.classifier,
         "base_version": base.version,
-        "data": [{"source": d.source, "points": len(d.scan),
-                  "intensity_scale": d.features.intensity_scale} for d in data],
+        "data": fit.stats.entries,
         "mode_table": table.to_dict(),
-        "class_points": _class_stats(data, rhos),
-        "validation": validation | {
+        "class_points": {name: {"points": n} for name, n in fit.stats.points.items()},
+        "validation": fit.validation | {
             "note": "the alpha model was fitted before this refit and is not refolded"
         },
+        "streaming": {"scans": fit.scans, "where": fit.where},
     }
-    report["plots"] = collect_plot_data(data, rhos, alpha_model=base.alpha_model)
+    if fit.skipped:
+        report["skipped"] = [{"scan": f.name, "reason": f.message} for f in fit.skipped]
+    skipped = {f.name for f in fit.skipped}
+    shown = [it for it in items if it.name not in skipped][:PLOT_SCANS]
+    data = [load_scan(it, plan) for it in shown]
+    alpha_max = float(np.deg2rad(profile.alpha_max_deg))
+    report["plots"] = collect_plot_data(
+        data, [reflectivity(d.features, base.alpha_model, alpha_max) for d in data],
+        alpha_model=base.alpha_model)
+    report["plots_computed_on"] = (f"the first {len(shown)} of the {fit.scans} scans"
+                                   if fit.scans > len(shown) else "every scan")
     files = dict(base_files)
     files.pop("checksums.json", None)
     files[MODES_FILE] = json.dumps(table.to_dict(), indent=2).encode()
     files[REPORT_FILE] = json.dumps(report, indent=2, default=float).encode()
     return FittedVersion(files, report, {"modes": _modes_summary(table),
-                                         "classifier": profile.classifier})
+                                         "classifier": profile.classifier,
+                                         "scans": fit.scans,
+                                         "skipped": [f.name for f in fit.skipped]})
 
 
 def refit_fused(

@@ -102,10 +102,11 @@ def test_fit_over_a_folder_with_progress_summary_and_report(
     result = json.loads(captured.out)
     assert result["version"] == 2 and result["active"] is False
     err = captured.err
-    assert "3/3" in progress_lines(err, "read")[-1]
+    assert "3/3" in progress_lines(err, "featurise")[-1]
+    assert "3/3" in progress_lines(err, "score")[-1]
     # the fit records its plot data, so the report needs no second pass over the scans
     assert not progress_lines(err, "report")
-    assert f"fitting the {OUSTER} mode table on 3 scans ({3 * N_POINTS:,} points)" in err
+    assert f"fitting the {OUSTER} mode table on 3 scans (in-process, cache " in err
     assert re.search(rf"published {OUSTER} version 2 \(not active\) from 3 scans in [0-9.]+ s; "
                      r"held-out blocks \(paper protocol\): alpha_model mIoU [0-9.]+", err)
     page = (report / "index.html").read_text()
