@@ -24,6 +24,7 @@ from starlette.concurrency import run_in_threadpool
 from app import __version__
 from app.api.admission import Admission
 from app.api.errors import install_error_handlers
+from app.api.gate import AdmissionGate
 from app.api.limits import BodyLimitMiddleware
 from app.api.metrics import ObservabilityMiddleware, show_profiles
 from app.api.pipeline import Pipeline, ProcessPipeline, ThreadPipeline, default_slots
@@ -111,7 +112,9 @@ def create_app(
     app.include_router(reports.router)
     app.include_router(viewer.router)
     app.mount("/static", viewer.static_files(), name="static")
-    # Added last = outermost: the request log and metrics also see the body-limit 413s.
+    # Added last = outermost: the request log and metrics also see the body-limit 413s and
+    # the admission gate's 503s (a refused scan never reaches the router).
+    app.add_middleware(AdmissionGate, state=app.state)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(ObservabilityMiddleware)
     return app

@@ -64,6 +64,16 @@ TARGETS: tuple[tuple[str, str, str, float], ...] = (
 )
 
 
+def parse_server_timing(header: str) -> dict[str, float]:
+    """``"queue;dur=0.1, pipeline;dur=19.8"`` -> ``{"queue": 0.1, "pipeline": 19.8}``."""
+    out = {}
+    for part in header.split(","):
+        name, _, dur = part.strip().partition(";dur=")
+        with contextlib.suppress(ValueError):
+            out[name] = float(dur)
+    return out
+
+
 def percentiles(values: list[float]) -> dict[str, float]:
     a = np.asarray(values, dtype=np.float64)
     if a.size == 0:
@@ -147,15 +157,21 @@ async def _clients(url: str, body: bytes, clients: int, duration_s: float,
                    backoff: bool = True) -> dict[str, Any]:
     ok_ms: list[float] = []
     rej_ms: list[float] = []
+    queue_ms: list[float] = []
+    pipeline_ms: list[float] = []
     other: dict[str, int] = {}
     errors: list[str] = []
     no_retry_after = 0
+    limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
+    # Made before the clock starts: an httpx client costs ~15 ms of CPU to make (its SSL
+    # context), which the first scans of the others waited for when each client made its own
+    # (measured: the first 503s took 1.5 s).
+    https = [httpx.AsyncClient(base_url=url, timeout=60, limits=limits) for _ in range(clients)]
     end = time.monotonic() + duration_s
 
-    async def client() -> None:
+    async def client(http: httpx.AsyncClient) -> None:
         nonlocal no_retry_after
-        limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
-        async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as http:
+        async with http:
             while time.monotonic() < end:
                 t0 = time.perf_counter()
                 try:
@@ -167,6 +183,9 @@ async def _clients(url: str, body: bytes, clients: int, duration_s: float,
                 dt = (time.perf_counter() - t0) * 1e3
                 if r.status_code == 200:
                     ok_ms.append(dt)
+                    timing = parse_server_timing(r.headers.get("server-timing", ""))
+                    queue_ms.append(timing.get("queue", 0.0))
+                    pipeline_ms.append(timing.get("pipeline", 0.0))
                 elif r.status_code == 503:
                     rej_ms.append(dt)
                     retry = r.headers.get("retry-after", "")
@@ -176,11 +195,13 @@ async def _clients(url: str, body: bytes, clients: int, duration_s: float,
                 else:
                     other[str(r.status_code)] = other.get(str(r.status_code), 0) + 1
 
-    await asyncio.gather(*(client() for _ in range(clients)))
+    await asyncio.gather(*(client(h) for h in https))
     return {"ok": len(ok_ms), "rejected": len(rej_ms), "other_statuses": other,
             "errors": len(errors), "error_examples": errors[:3],
             "rejected_without_retry_after": no_retry_after,
             "ok_latency_ms": percentiles(ok_ms), "rejected_latency_ms": percentiles(rej_ms),
+            # The server's own view of the 200s (Server-Timing): queue wait and pipeline.
+            "ok_queue_ms": percentiles(queue_ms), "ok_pipeline_ms": percentiles(pipeline_ms),
             "ok_per_s": round(len(ok_ms) / duration_s, 1)}
 
 

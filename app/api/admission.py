@@ -2,10 +2,16 @@
 
 A scan is *admitted* only when its expected wait for a slot is within the bound
 (``LIDARSEG_MAX_QUEUE_MS``, or less with the client's ``X-Deadline-Ms``); otherwise it gets
-503 with ``Retry-After`` at once. An admitted scan that has still not got a slot when its bound
-runs out gets the same 503 (estimates can be wrong; the bound holds anyway). So the scans a
-worker holds are at most ``slots`` running plus ``max_waiting`` waiting, whatever the number of
-clients, and nothing waits longer than the bound.
+503 with ``Retry-After`` at once, before its body is read. So the scans a worker holds are at
+most ``slots`` running plus ``max_waiting`` waiting, whatever the number of clients.
+
+An admitted scan has been uploaded by the time it asks for a slot; estimates can be wrong, so
+it may wait somewhat longer than the bound. Without ``X-Deadline-Ms`` it then still gets its
+slot, up to :data:`HARD_WAIT_FACTOR` times the bound (a backstop for slots that do not come
+back, e.g. a replaced child failing to start). Measured (issue 15, 64 clients): refusing it
+as soon as the bound ran out gave 6-8 % of the 503s only after 100-300 ms, after its 2 MiB had
+been received, where an answer was a few ms away. With ``X-Deadline-Ms`` the client has said
+when an answer stops being useful, so the scan gets its 503 when the bound runs out.
 
 Everything here runs on the event loop thread (no locks): slots are handed over in FIFO order.
 """
@@ -22,6 +28,8 @@ from app.errors import InvalidParameter, Overloaded
 
 #: Largest ``X-Deadline-Ms`` accepted (one hour).
 MAX_DEADLINE_MS = 3_600_000
+#: An admitted scan without ``X-Deadline-Ms`` waits at most this many times its bound.
+HARD_WAIT_FACTOR = 5.0
 
 
 def parse_deadline_ms(value: str | None) -> float | None:
@@ -42,10 +50,12 @@ def parse_deadline_ms(value: str | None) -> float | None:
 
 @dataclass
 class Ticket:
-    """One admitted scan: when it arrived and how long it may wait for a slot (seconds)."""
+    """One admitted scan: when it arrived, its wait bound and how long it may wait for a slot at
+    the most (seconds; see the module docstring)."""
 
     arrived: float
     max_wait_s: float
+    hard_wait_s: float = math.inf
     #: Set by ``acquire``: the slot (-1 before) and how long it waited for it (seconds).
     slot: int = -1
     waited_s: float = 0.0
@@ -103,6 +113,27 @@ class Admission:
         )
 
     # ------------------------------------------------------------------ protocol
+    def _check(self, deadline_ms: float | None) -> tuple[float, Overloaded | None]:
+        """(the wait bound of a scan arriving now, the refusal it gets or None)."""
+        bound = self.max_wait_s
+        if deadline_ms is not None:
+            bound = min(bound, deadline_ms / 1e3 - self.service_s)
+        expected = self.expected_wait_s()
+        if deadline_ms is not None and expected > bound and bound < self.max_wait_s:
+            return bound, Overloaded(
+                f"the answer would take about {(expected + self.service_s) * 1e3:.0f} ms, more "
+                f"than the {deadline_ms:.0f} ms of X-Deadline-Ms; retry later or allow more time",
+                retry_after_s=math.ceil(max(1.0, expected)),
+            )
+        if self.pending >= self.max_waiting + max(0, self.slots - self.busy) or expected > bound:
+            return bound, self._refuse(expected, max(bound, 0.0))
+        return bound, None
+
+    def refusal(self, deadline_ms: float | None = None) -> Overloaded | None:
+        """The :class:`Overloaded` that :meth:`admit` would raise now, or None (admits nothing):
+        for refusing a scan from its request head alone (:class:`AdmissionGate`)."""
+        return self._check(deadline_ms)[1]
+
     def admit(self, deadline_ms: float | None = None) -> Ticket:
         """Admit a scan arriving now, or raise :class:`Overloaded` at once.
 
@@ -110,20 +141,12 @@ class Admission:
         wait may then use only what the expected service time leaves of it.
         """
         now = time.monotonic()
-        bound = self.max_wait_s
-        if deadline_ms is not None:
-            bound = min(bound, deadline_ms / 1e3 - self.service_s)
-        expected = self.expected_wait_s()
-        if deadline_ms is not None and expected > bound and bound < self.max_wait_s:
-            raise Overloaded(
-                f"the answer would take about {(expected + self.service_s) * 1e3:.0f} ms, more "
-                f"than the {deadline_ms:.0f} ms of X-Deadline-Ms; retry later or allow more time",
-                retry_after_s=math.ceil(max(1.0, expected)),
-            )
-        if self.pending >= self.max_waiting + max(0, self.slots - self.busy) or expected > bound:
-            raise self._refuse(expected, max(bound, 0.0))
+        bound, refused = self._check(deadline_ms)
+        if refused is not None:
+            raise refused
         self.pending += 1
-        return Ticket(arrived=now, max_wait_s=bound)
+        hard = bound if deadline_ms is not None else bound * HARD_WAIT_FACTOR
+        return Ticket(arrived=now, max_wait_s=bound, hard_wait_s=hard)
 
     def cancel(self, ticket: Ticket) -> None:
         """Give up an admitted ticket that never asked for a slot (e.g. its body failed)."""
@@ -132,9 +155,9 @@ class Admission:
             ticket.slot = -2
 
     async def acquire(self, ticket: Ticket) -> int:
-        """A slot for ``ticket``, within what is left of its wait bound, else Overloaded.
+        """A slot for ``ticket``, within what is left of its longest wait, else Overloaded.
 
-        The bound counts from the ticket's arrival, so a slow upload uses it up too;
+        The wait counts from the ticket's arrival, so a slow upload uses it up too;
         ``ticket.waited_s`` is the time spent here (the queue time).
         """
         asked = time.monotonic()
@@ -142,7 +165,8 @@ class Admission:
             if self._free and not self.waiting:
                 ticket.slot = self._free.pop()
                 return ticket.slot
-            left = ticket.max_wait_s - (time.monotonic() - ticket.arrived)
+            left = min(ticket.hard_wait_s, MAX_DEADLINE_MS / 1e3) - (
+                time.monotonic() - ticket.arrived)
             if left <= 0:
                 raise self._refuse(self.expected_wait_s(), ticket.max_wait_s)
             fut: asyncio.Future[int] = asyncio.get_running_loop().create_future()
@@ -160,9 +184,10 @@ class Admission:
                     else:
                         fut.cancel()  # release() skips cancelled waiters
             if not got:
+                waited = time.monotonic() - ticket.arrived
                 raise Overloaded(
-                    f"the server is at capacity: this scan waited {ticket.max_wait_s * 1e3:.0f} "
-                    "ms for the pipeline without getting it; retry later",
+                    f"the server is at capacity: this scan waited {waited * 1e3:.0f} ms for the "
+                    "pipeline without getting it; retry later",
                     retry_after_s=math.ceil(max(1.0, self.expected_wait_s())),
                 )
             ticket.slot = fut.result()

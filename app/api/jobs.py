@@ -1,8 +1,9 @@
 """One /segment job: what the route hands to the pipeline and what comes back.
 
 Both sides are plain picklable data, because the pipeline usually runs in a child process
-(:mod:`app.api.pipeline`). To add a /segment parameter: add a field to :class:`SegmentJob`,
-fill it in the route, and pass it on in :func:`run_job`.
+(:mod:`app.api.pipeline`); the body and the encoded answer travel beside them (through the
+slot's shared memory, :mod:`app.api.slot`). To add a /segment parameter: add a field to
+:class:`SegmentJob`, fill it in the route, and pass it on in :func:`run_job`.
 """
 
 from __future__ import annotations
@@ -54,6 +55,34 @@ class SegmentJob:
 
 
 @dataclass
+class RequestBody:
+    """A request body as it arrived: its chunks, not joined.
+
+    The process pipeline copies the chunks straight into its slot's shared memory (one copy of
+    the body in the worker, none in the child); only the thread pipeline and bodies too large
+    for the shared memory are joined into one ``bytes``.
+    """
+
+    chunks: list[bytes]
+    nbytes: int
+
+    @classmethod
+    def of(cls, data: bytes) -> RequestBody:
+        return cls([data], len(data))
+
+    def join(self) -> bytes:
+        return self.chunks[0] if len(self.chunks) == 1 else b"".join(self.chunks)
+
+    def copy_into(self, buf: memoryview) -> None:
+        """Write the body to the start of ``buf`` (which holds at least ``nbytes``)."""
+        pos = 0
+        for chunk in self.chunks:
+            end = pos + len(chunk)
+            buf[pos:end] = chunk
+            pos = end
+
+
+@dataclass
 class SegmentOutcome:
     """What the route turns into the response (no arrays besides the encoded content)."""
 
@@ -87,7 +116,8 @@ def _features_npy(result: SegmentResult, xyz: np.ndarray | None = None) -> bytes
     return buf.getvalue()
 
 
-def run_job(service: LidarSegService, body: bytes, job: SegmentJob) -> SegmentOutcome:
+def run_job(service: LidarSegService, body: bytes | memoryview,
+            job: SegmentJob) -> SegmentOutcome:
     """Decode, segment and encode one scan (all the CPU work of a /segment request).
 
     Raises the service's domain errors (bad body, unknown sensor, ...) unchanged.

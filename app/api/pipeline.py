@@ -9,9 +9,11 @@ call (a CPU budget cannot be enforced; SIGTERM waited for it).
 
 * :class:`ProcessPipeline` (``LIDARSEG_PIPELINE=process``, the default): one child process
   per slot (:mod:`app.api.slot`), started by a forkserver that has the pipeline imported. The
-  event loop only moves bytes. A scan that uses more than ``LIDARSEG_SCAN_CPU_BUDGET_S`` of
-  CPU is ended by killing its child (422 to the client); the slot is replaced in the
-  background and rejoins the pool when it is ready.
+  event loop only moves bytes: the body into the slot's shared memory, a small message over
+  the slot's socket, and, when the child's answer is readable (``loop.add_reader``: no thread
+  per scan), the encoded labels back out of the shared memory. A scan that uses more than
+  ``LIDARSEG_SCAN_CPU_BUDGET_S`` of CPU is ended by killing its child (422 to the client);
+  the slot is replaced in the background and rejoins the pool when it is ready.
 * :class:`ThreadPipeline` (``LIDARSEG_PIPELINE=thread``): the same jobs in the threadpool,
   for tests and embedding (a service object handed to ``create_app``); no isolation, no budget.
 
@@ -24,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import mmap
 import multiprocessing
 import os
 import threading
@@ -32,11 +35,12 @@ from collections.abc import Callable
 from multiprocessing.connection import Connection
 from multiprocessing.context import ForkServerContext
 from multiprocessing.process import BaseProcess
+from multiprocessing.reduction import recv_handle
 from typing import Protocol
 
 from anyio import to_thread
 
-from app.api.jobs import SegmentJob, SegmentOutcome, run_job
+from app.api.jobs import RequestBody, SegmentJob, SegmentOutcome, run_job
 from app.config import Settings
 from app.errors import LidarSegError, ScanTooExpensive
 from app.service import LidarSegService
@@ -69,7 +73,7 @@ class Pipeline(Protocol):
 
     async def start(self) -> None: ...
 
-    async def run(self, slot: int, body: bytes, job: SegmentJob) -> SegmentOutcome: ...
+    async def run(self, slot: int, body: RequestBody, job: SegmentJob) -> SegmentOutcome: ...
 
     async def close(self) -> None: ...
 
@@ -114,11 +118,11 @@ class ThreadPipeline:
 
         scratch.set_pool_size(self.slots)
 
-    async def run(self, slot: int, body: bytes, job: SegmentJob) -> SegmentOutcome:
+    async def run(self, slot: int, body: RequestBody, job: SegmentJob) -> SegmentOutcome:
         t0 = time.monotonic()
         ok = False
         try:
-            out = await to_thread.run_sync(run_job, self.service, body, job)
+            out = await to_thread.run_sync(run_job, self.service, body.join(), job)
             ok = True
             return out
         finally:
@@ -137,13 +141,18 @@ class _Slot:
         self.index = index
         self.proc: BaseProcess | None = None
         self.conn: Connection | None = None
+        #: The child's shared memory (:mod:`app.api.slot`), None when it has none.
+        self.shared: mmap.mmap | None = None
         self.pid = 0
         self.started = 0.0
 
     def stop(self, timeout_s: float = 2.0) -> None:
         """Ask the child to end, then kill it (blocking)."""
-        conn, proc = self.conn, self.proc
-        self.conn, self.proc, self.pid = None, None, 0
+        conn, proc, shared = self.conn, self.proc, self.shared
+        self.conn, self.proc, self.pid, self.shared = None, None, 0, None
+        if shared is not None:
+            with contextlib.suppress(BufferError, ValueError):
+                shared.close()
         if conn is not None:
             with contextlib.suppress(OSError, ValueError):
                 conn.send(None)
@@ -191,10 +200,17 @@ class ProcessPipeline:
                                  name=f"lidarseg-slot-{slot.index}", daemon=True)
         proc.start()
         child.close()
+        shared: mmap.mmap | None = None
         try:
             if not parent.poll(SLOT_START_TIMEOUT_S):
                 raise PipelineCrashed(f"pipeline slot {slot.index} did not start in time")
-            kind, pid = parent.recv()
+            kind, pid, size = parent.recv()
+            if size:
+                fd = recv_handle(parent)
+                try:
+                    shared = mmap.mmap(fd, size)
+                finally:
+                    os.close(fd)
         except (EOFError, OSError, PipelineCrashed) as exc:
             proc.kill()
             proc.join(5)
@@ -202,6 +218,7 @@ class ProcessPipeline:
             raise PipelineCrashed(f"pipeline slot {slot.index} failed to start: {exc}") from exc
         assert kind == "ready"
         slot.proc, slot.conn, slot.pid, slot.started = proc, parent, int(pid), time.monotonic()
+        slot.shared = shared
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
@@ -218,7 +235,8 @@ class ProcessPipeline:
     def status(self) -> dict[str, object]:
         ready = sum(1 for s in self._slots if s.proc is not None)
         return {"mode": "process", "slots": self.slots, "ready": ready,
-                "pids": [s.pid for s in self._slots if s.pid], "replaced": self.replaced}
+                "pids": [s.pid for s in self._slots if s.pid], "replaced": self.replaced,
+                "shared_memory": all(s.shared is not None for s in self._slots if s.pid)}
 
     def pids(self) -> list[int]:
         return [s.pid for s in self._slots if s.pid]
@@ -247,42 +265,103 @@ class ProcessPipeline:
         task.add_done_callback(self._replacing.discard)
 
     # ------------------------------------------------------------------ one scan
-    def _converse(self, slot: _Slot, body: bytes, job: SegmentJob) -> tuple[str, object, bool]:
-        """Send one job to ``slot``'s child and wait for the answer within the CPU budget
-        (blocking, in a worker thread). Returns (kind, payload, recycle) as the child sent it,
-        or ("budget"|"died", None, True)."""
-        conn, pid = slot.conn, slot.pid
-        if conn is None:
-            return "died", None, True
+    async def _answered(self, slot: _Slot, conn: Connection, cpu0: float, t0: float) -> bool:
+        """Wait until the child's answer is readable (True) or the scan is over its CPU budget
+        (False), on the event loop: a reader on the slot's socket, a timer for the budget."""
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[bool] = loop.create_future()
         budget = self.settings.scan_cpu_budget_s
         # A backstop for a child that is starved rather than busy (CPU time stands still).
         wall_limit = max(30.0, 10.0 * budget)
+        timer: asyncio.TimerHandle | None = None
+
+        def readable() -> None:
+            if not fut.done():
+                fut.set_result(True)
+
+        def watch() -> None:
+            nonlocal timer
+            if fut.done():
+                return
+            try:
+                over = process_cpu_s(slot.pid) - cpu0 > budget
+            except (OSError, ValueError):
+                over = False  # gone: its socket is readable (EOF) at once
+            if over or time.monotonic() - t0 > wall_limit:
+                fut.set_result(False)
+                return
+            timer = loop.call_later(_WATCH_S, watch)
+
+        fd = conn.fileno()
+        loop.add_reader(fd, readable)
+        timer = loop.call_later(_WATCH_S, watch)
+        try:
+            return await fut
+        finally:
+            loop.remove_reader(fd)
+            # uvloop leaves the descriptor non-blocking; the Connection's reads and writes
+            # (an answer larger than the socket buffer, a body through the pipe) need it
+            # blocking.
+            os.set_blocking(fd, True)
+            if timer is not None:
+                timer.cancel()
+
+    async def _converse(self, slot: _Slot, body: RequestBody,
+                        job: SegmentJob) -> tuple[str, object, bool]:
+        """Send one job to ``slot``'s child and wait for the answer within the CPU budget.
+        Returns (kind, payload, recycle) as the child sent it (an ``"ok"`` outcome with its
+        content filled in), or ("budget"|"died", None, True)."""
+        conn, pid, shared = slot.conn, slot.pid, slot.shared
+        if conn is None:
+            return "died", None, True
         try:
             cpu0 = process_cpu_s(pid)
             t0 = time.monotonic()
-            conn.send(job)
-            conn.send_bytes(body)
-            while not conn.poll(_WATCH_S):
-                if process_cpu_s(pid) - cpu0 > budget or time.monotonic() - t0 > wall_limit:
-                    return "budget", None, True
-            kind, payload, recycle = conn.recv()
+            if shared is not None and body.nbytes <= len(shared):
+                body.copy_into(memoryview(shared))
+                conn.send((job, body.nbytes))
+            else:  # too large for the shared memory: through the pipe, off the event loop
+                conn.send((job, -1))
+                await to_thread.run_sync(conn.send_bytes, body.join())
+            if not await self._answered(slot, conn, cpu0, t0):
+                return "budget", None, True
+            kind, payload, recycle, where = conn.recv()
+            if kind == "ok" and where is not None:
+                assert isinstance(payload, SegmentOutcome)
+                if where[0] == "shared" and shared is not None:
+                    start, length = int(where[1]), int(where[2])
+                    payload.content = shared[start:start + length]  # a copy: the slot is reused
+                else:
+                    payload.content = await to_thread.run_sync(conn.recv_bytes)
             return str(kind), payload, bool(recycle)
-        except (EOFError, OSError, ValueError):
+        except (EOFError, OSError, ValueError) as exc:
+            log.warning("pipeline slot %d: the conversation with its process failed: %r",
+                        slot.index, exc)
             return "died", None, True
 
-    async def run(self, slot: int, body: bytes, job: SegmentJob) -> SegmentOutcome:
-        """Segment one scan on ``slot`` (which the caller got from the admission)."""
-        s = self._slots[slot]
+    async def _conversation(self, slot: _Slot, body: RequestBody,
+                            job: SegmentJob) -> tuple[str, object]:
+        """:meth:`_converse`, then the slot back to the admission (or replaced)."""
         t0 = time.monotonic()
         kind, payload, recycle = "died", None, True
         try:
-            kind, payload, recycle = await to_thread.run_sync(self._converse, s, body, job)
+            kind, payload, recycle = await self._converse(slot, body, job)
         finally:
             if recycle or kind in ("budget", "died"):
-                self._replace(s, {"budget": "CPU budget exceeded", "died": "it died"}.get(
+                self._replace(slot, {"budget": "CPU budget exceeded", "died": "it died"}.get(
                     kind, "memory above LIDARSEG_SLOT_MAX_RSS_MIB"))
             else:
-                self.on_free(slot, time.monotonic() - t0 if kind == "ok" else None)
+                self.on_free(slot.index, time.monotonic() - t0 if kind == "ok" else None)
+        return kind, payload
+
+    async def run(self, slot: int, body: RequestBody, job: SegmentJob) -> SegmentOutcome:
+        """Segment one scan on ``slot`` (which the caller got from the admission).
+
+        The conversation is shielded: a request cancelled meanwhile (e.g. at shutdown) leaves
+        it to finish and hand the slot back, never a slot with an answer still on its way.
+        """
+        conversation = asyncio.ensure_future(self._conversation(self._slots[slot], body, job))
+        kind, payload = await asyncio.shield(conversation)
         if kind == "ok":
             assert isinstance(payload, SegmentOutcome)
             return payload

@@ -138,3 +138,48 @@ def test_a_version_activated_through_the_worker_labels_the_next_scan(
         assert c.post(f"/profiles/{OUSTER}/activate", params={"version": 1},
                       headers=admin).status_code == 200
         assert served() == "1"
+
+
+def _slot_with_small_shared_memory(conn: Connection, settings: Settings, index: int) -> None:
+    """A pipeline slot with 256 KiB of shared memory (child only): a 512 KiB body and a
+    917 KiB npy answer take the pipe, a 128 KiB label answer the shared memory."""
+    slot_module.SHARED_BYTES = 256 << 10
+    slot_main(conn, settings, index)
+
+
+def _answers(c: TestClient, bodies: list[bytes]) -> list[tuple[bytes, list[int]]]:
+    """(octet labels, JSON labels) of every body, npy with xyz included in the check."""
+    out = []
+    for body in bodies:
+        octet = c.post("/segment", params={"sensor": OUSTER}, content=body,
+                       headers={"Content-Type": OCTET})
+        assert octet.status_code == 200, octet.text
+        doc = c.post("/segment", params={"sensor": OUSTER}, content=body,
+                     headers={"Content-Type": OCTET, "Accept": "application/json"})
+        assert doc.status_code == 200, doc.text
+        npy = c.post("/segment", params={"sensor": OUSTER, "xyz": "true"}, content=body,
+                     headers={"Content-Type": OCTET, "Accept": NPY})
+        assert npy.status_code == 200, npy.text
+        out.append((octet.content + npy.content, doc.json()["labels"]))
+    return out
+
+
+def test_answers_through_shared_memory_and_the_pipe_equal_the_in_process_ones(
+    store_dir: Path, sim: SimulatedScan, sim_fit: SimulatedScan,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Two scans of different sizes, alternately through one slot (nothing of the previous
+    scan may leak from the reused shared memory), then through a slot whose shared memory is
+    too small for them: the same bytes as the thread pipeline's."""
+    bodies = [kitti_bytes(sim_fit.scan), kitti_bytes(sim.scan), kitti_bytes(sim_fit.scan)]
+    with TestClient(create_app(make_settings(store_dir))) as c:
+        expected = _answers(c, bodies)
+    settings = make_settings(store_dir, pipeline="process", pipeline_slots=1)
+    with TestClient(create_app(settings)) as c:
+        assert c.app.state.pipeline.status()["shared_memory"] is True  # type: ignore[attr-defined]
+        assert _answers(c, bodies) == expected
+    monkeypatch.setattr(pipeline_module, "_forkserver_context",
+                        lambda: multiprocessing.get_context("spawn"))
+    monkeypatch.setattr(slot_module, "slot_main", _slot_with_small_shared_memory)
+    with TestClient(create_app(settings)) as c:
+        assert _answers(c, bodies[1:2]) == expected[1:2]

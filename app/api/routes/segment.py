@@ -16,7 +16,15 @@ from fastapi import APIRouter, Header, Query, Request, Response
 
 from app.api.admission import Admission, parse_deadline_ms
 from app.api.deps import ServiceDep
-from app.api.jobs import FEATURES_DTYPE, FEATURES_XYZ_DTYPE, JSON, NPY, OCTET, SegmentJob
+from app.api.jobs import (
+    FEATURES_DTYPE,
+    FEATURES_XYZ_DTYPE,
+    JSON,
+    NPY,
+    OCTET,
+    RequestBody,
+    SegmentJob,
+)
 from app.api.metrics import POINTS, QUEUE_SECONDS, REJECTED, observe_stages, request_state
 from app.api.pipeline import Pipeline
 from app.api.schemas import SCAN_REQUEST_BODY, SegmentJSON, error_responses
@@ -70,6 +78,18 @@ def negotiate(accept: str | None) -> str:
         if media in RESPONSE_TYPES and q > 0 and q > best_q:
             best, best_q = media, q
     return best
+
+
+async def read_body(request: Request) -> RequestBody:
+    """The request body as its chunks (the process pipeline copies them into shared memory
+    without joining them first)."""
+    chunks: list[bytes] = []
+    n = 0
+    async for chunk in request.stream():
+        if chunk:
+            chunks.append(chunk)
+            n += len(chunk)
+    return RequestBody(chunks, n)
 
 
 def _format_scale(scale: float) -> str:
@@ -149,7 +169,7 @@ async def segment(
         REJECTED.labels("expected_wait").inc()
         raise
     try:
-        body = await asyncio.wait_for(request.body(), service.settings.body_timeout_s)
+        body = await asyncio.wait_for(read_body(request), service.settings.body_timeout_s)
     except TimeoutError:
         admission.cancel(ticket)
         raise RequestTimeout(
