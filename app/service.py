@@ -45,6 +45,14 @@ from app.store import ModelStore, parse_version
 Labels = np.ndarray
 
 
+def _streamed(fitted: FittedVersion, items: Sequence[ScanItem]) -> dict[str, Any]:
+    """What a fit over scan files adds to its answer: scans used, scans skipped (uploads are
+    never skipped: a bad upload is refused)."""
+    if not items:
+        return {}
+    return {"scans": fitted.summary.get("scans"), "skipped": fitted.summary.get("skipped", [])}
+
+
 def intensity_limit(profile: SensorProfile, intensity_scale: float | None) -> float:
     """The largest plausible intensity in the units a client sends for ``profile``.
 
@@ -191,8 +199,7 @@ class LidarSegService:
             "version": version,
             "active": activate,
             "modes": fitted.summary["modes"],
-            "scans": fitted.summary.get("scans"),
-            "skipped": fitted.summary.get("skipped", []),
+            **_streamed(fitted, items),
             "report": fitted.report,
         }
 
@@ -220,8 +227,7 @@ class LidarSegService:
             "active": activate,
             "classifier": fitted.summary["classifier"],
             "validation": fitted.summary.get("validation"),
-            "scans": fitted.summary.get("scans"),
-            "skipped": fitted.summary.get("skipped", []),
+            **_streamed(fitted, items),
             "report": fitted.report,
         }
 

@@ -60,8 +60,9 @@ class FusedConfig:
     """Everything that defines a fused model fit (recorded in its manifest and report).
 
     hidden .. seed: network and training (see :class:`FusedMLPClassifier`).
-    max_rows_per_class: at most this many training rows per class (seeded subsample; bounds
-        the fit time and, with the class weights, evens out the classes).
+    max_rows_per_class: at most this many training rows per class (a seeded bottom-k sample,
+        :mod:`app.fitting.reservoir`; bounds the fit time and memory whatever the number of
+        scans and, with the class weights, evens out the classes).
     classes: ``"labelled"`` learns every labelled class (RELLIS-3D ids) with at least
         ``min_class_rows`` training rows, so that e.g. concrete is concrete and not grass;
         ``"paper"`` only the five paper classes (every return is then forced into one).

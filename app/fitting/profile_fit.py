@@ -1,14 +1,17 @@
-"""Fitting whole profile versions: the one code path behind the CLI, the API and the store build.
+"""Reference-sensor versions (Ouster): α network, mode table and fused model fitted together,
+and the selection of the classifier a version serves.
 
 Every fit goes through :meth:`Segmenter.features`, the function the service runs per scan, so
 the statistics are taken on exactly the quantities that are served. Validation within the
-uploaded scans is on *held-out blocks* (``app.fitting.validation.block_folds``: contiguous
-45° azimuth blocks with a guard band): everything that is fitted (α ground truth maxima, the α
-network, the mode table, the fused model) is fitted on the other blocks only and scored on the
-held-out one. Interleaved narrow sectors share every object's range and place with the
-training data and rewarded position priors that did not transfer to a new scan (DESIGN §7), so
-they are reported beside, never used to choose. Validation across recordings and sensors is
-``app.fitting.build_store``'s (other recordings are not part of one upload).
+scans is on *held-out blocks* (:data:`app.fitting.labelled.BLOCKS`: contiguous 45° azimuth
+blocks with a guard band): everything that is fitted (α ground truth maxima, the α network, the
+mode table, the fused model) is fitted on the other blocks only and scored on the held-out
+one. Interleaved narrow sectors share every object's range and place with the training data
+and rewarded position priors that did not transfer to a new scan (DESIGN §7), so they are
+reported beside, never used to choose. The fused model is fitted and validated by the
+streamed fit every fused fit uses (:mod:`app.fitting.fused_stream`); refits of an existing
+version's parts are :mod:`app.fitting.refit`'s; validation across recordings and sensors is
+:mod:`app.fitting.build_store`'s.
 
 A reference version carries both classifiers (the paper's mode table and the fused model of
 ``app.fitting.fused_train``); its profile selects the one that validates better on the paper
