@@ -130,24 +130,24 @@ def test_a_bad_label_file_is_named_and_nothing_is_published(
 
     store = Path(shutil.copytree(tiny_store, tmp_path / "store"))
     scans = tmp_path / "scans"
-    write_scans(scans, range(20, 26))
-    bad = scans / "0023.label"
+    write_scans(scans, range(100, 201))  # 100 good scans and one bad label file
+    bad = scans / "0150.label"
     bad.write_bytes(bad.read_bytes()[:-40])  # ten labels short
     before = ModelStore(store).versions(OUSTER)
-    code = main(_fit_cmd(store, scans, tmp_path / "cache"))
+    code = main(_fit_cmd(store, scans, tmp_path / "cache", "--no-cache"))
     err = capsys.readouterr().err
     assert code == 2
-    assert "0023.label" in err and "--skip-bad" in err
+    assert "0150.label" in err and "--skip-bad" in err and "Traceback" not in err
     assert ModelStore(store).versions(OUSTER) == before
-    code = main(_fit_cmd(store, scans, tmp_path / "cache", "--skip-bad"))
+    code = main(_fit_cmd(store, scans, tmp_path / "cache", "--no-cache", "--skip-bad"))
     captured = capsys.readouterr()
     assert code == 0, captured.err
     result = json.loads(captured.out)
-    assert result["scans"] == 5 and result["skipped"] == [str(scans / "0023.bin")]
+    assert result["scans"] == 100 and result["skipped"] == [str(scans / "0150.bin")]
     report = json.loads(ModelStore(store).verify(OUSTER, result["version"])[REPORT_FILE])
-    assert report["skipped"][0]["scan"] == str(scans / "0023.bin")
-    assert "0023.label" in report["skipped"][0]["reason"]
-    assert len(report["data"]) == 5
+    assert report["skipped"][0]["scan"] == str(scans / "0150.bin")
+    assert "0150.label" in report["skipped"][0]["reason"]
+    assert len(report["data"]) == 100
 
 
 def test_an_unreadable_scan_is_named(tiny_store: Path, tmp_path: Path,
@@ -189,3 +189,32 @@ def test_a_killed_fit_resumes_from_its_cache(tiny_store: Path, tmp_path: Path) -
     fresh = refit_fused(ModelStore(store).verify(OUSTER, 2), items=folder_items(scans))
     assert ModelStore(store).verify(OUSTER, resumed["version"])[FUSED_FILE] == (
         fresh.files[FUSED_FILE])
+
+
+def test_an_existing_scheduler_is_used_by_address(tiny_store: Path, scans_dir: Path,
+                                                  tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    from dask.distributed import LocalCluster
+
+    store = Path(shutil.copytree(tiny_store, tmp_path / "store"))
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        code = main(_fit_cmd(store, scans_dir, tmp_path / "cache", "--no-cache",
+                             "--scheduler", cluster.scheduler_address))
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert f"dask scheduler {cluster.scheduler_address}" in captured.err
+    version = json.loads(captured.out)["version"]
+    here = refit_fused(ModelStore(store).verify(OUSTER, 2), items=folder_items(scans_dir))
+    assert ModelStore(store).verify(OUSTER, version)[FUSED_FILE] == here.files[FUSED_FILE]
+
+
+def test_an_unreachable_scheduler_is_exit_2(tiny_store: Path, scans_dir: Path, tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(_fit_cmd(tiny_store, scans_dir, tmp_path / "cache", "--scheduler",
+                         "tcp://127.0.0.1:9"))
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in err
