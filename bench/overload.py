@@ -27,11 +27,13 @@ import asyncio
 import contextlib
 import json
 import os
+import re
 import shutil
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Coroutine
 from pathlib import Path
 from typing import Any
 
@@ -205,6 +207,18 @@ async def _clients(url: str, body: bytes, clients: int, duration_s: float,
             "ok_per_s": round(len(ok_ms) / duration_s, 1)}
 
 
+def run_clients(main: Coroutine[Any, Any, dict[str, Any]]) -> dict[str, Any]:
+    """Runs the clients on uvloop when it is installed (the server's own loop), else on
+    asyncio's: 64 clients pushing 2 MiB bodies through one Python loop should measure the
+    server, not their own loop."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(main)
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        return runner.run(main)
+
+
 def _pathological_bodies() -> dict[str, tuple[bytes, str]]:
     n = 1_999_999
     ply = (b"ply\nformat ascii 1.0\nelement vertex %d\nproperty float x\nproperty float y\n"
@@ -218,6 +232,14 @@ def _pathological_bodies() -> dict[str, tuple[bytes, str]]:
         "ascii_ply_2m": (ply, "application/x-ply"),
         "random_2m": (rows.tobytes(), OCTET),
     }
+
+
+def rejected_by_reason(metrics: str) -> dict[str, float]:
+    """``lidarseg_rejected_total`` by ``reason`` from a /metrics text (since the server
+    started: the warm-up sends none)."""
+    found = re.findall(r'^lidarseg_rejected_total\{reason="(\w+)"\} ([0-9.e+]+)$', metrics,
+                       re.M)
+    return {reason: float(value) for reason, value in found}
 
 
 def check(doc: dict[str, Any]) -> list[dict[str, Any]]:
@@ -250,7 +272,7 @@ def run(data: Path, store: Path, work: Path, *, clients: int = 64,
                 http.post("/segment", content=body, headers={"Content-Type": OCTET})
         cpu0, own0, srv0 = psutil.cpu_times(), _tree_cpu(os.getpid()), _tree_cpu(server.proc.pid)
         with HealthProbe(server.url) as probe:
-            res = asyncio.run(_clients(server.url, body, clients, duration_s))
+            res = run_clients(_clients(server.url, body, clients, duration_s))
         cpu1, own1, srv1 = psutil.cpu_times(), _tree_cpu(os.getpid()), _tree_cpu(server.proc.pid)
         busy = sum(cpu1) - cpu1.idle - (sum(cpu0) - cpu0.idle)
         # Where the machine's CPU went: the server (worker + pipeline), this benchmark's own
@@ -262,6 +284,7 @@ def run(data: Path, store: Path, work: Path, *, clients: int = 64,
         }
         res["healthz_ms"] = percentiles(probe.ms)
         res["healthz_failures"] = probe.failures
+        res["rejected_by_reason"] = rejected_by_reason(httpx.get(server.url + "/metrics").text)
         res["peak_rss_mib"] = memory(server.proc.pid)
         res["machine_busy_cores"] = round(busy / duration_s, 2)
         doc["clients64" if clients == 64 else f"clients{clients}"] = res
@@ -273,7 +296,7 @@ def run(data: Path, store: Path, work: Path, *, clients: int = 64,
 
         if no_backoff:
             with HealthProbe(server.url) as probe:
-                hammer = asyncio.run(_clients(server.url, body, clients, duration_s, False))
+                hammer = run_clients(_clients(server.url, body, clients, duration_s, False))
             hammer["healthz_ms"] = percentiles(probe.ms)
             doc[f"clients{clients}_no_backoff"] = hammer
             print(f"overload without backoff: {hammer['ok']} answers (p99 "
@@ -289,9 +312,10 @@ def run(data: Path, store: Path, work: Path, *, clients: int = 64,
                                headers={"Content-Type": media_type}, timeout=300)
                 seconds = time.perf_counter() - t0
                 time.sleep(0.2)
-            entry = {"status": r.status_code, "seconds": round(seconds, 3),
-                     "answer": r.text[:160] if r.status_code != 200 else "labels",
-                     "healthz_ms": percentiles(probe.ms), "healthz_failures": probe.failures}
+            entry: dict[str, Any] = {
+                "status": r.status_code, "seconds": round(seconds, 3),
+                "answer": r.text[:160] if r.status_code != 200 else "labels",
+                "healthz_ms": percentiles(probe.ms), "healthz_failures": probe.failures}
             doc["pathological"][name] = entry
             print(f"pathological {name}: {r.status_code} in {seconds:.2f} s; /healthz p99 "
                   f"{entry['healthz_ms'].get('p99')} ms", flush=True)

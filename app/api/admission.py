@@ -8,10 +8,11 @@ most ``slots`` running plus ``max_waiting`` waiting, whatever the number of clie
 An admitted scan has been uploaded by the time it asks for a slot; estimates can be wrong, so
 it may wait somewhat longer than the bound. Without ``X-Deadline-Ms`` it then still gets its
 slot, up to :data:`HARD_WAIT_FACTOR` times the bound (a backstop for slots that do not come
-back, e.g. a replaced child failing to start). Measured (issue 15, 64 clients): refusing it
-as soon as the bound ran out gave 6-8 % of the 503s only after 100-300 ms, after its 2 MiB had
-been received, where an answer was a few ms away. With ``X-Deadline-Ms`` the client has said
-when an answer stops being useful, so the scan gets its 503 when the bound runs out.
+back, e.g. a replaced child failing to start). Measured (issue 15, 64 clients on one worker):
+refusing it as soon as the bound ran out gave 6-8 % of the 503s, each only after 100-400 ms
+(its 2 MiB received and then thrown away), the slowest answers of the run. With
+``X-Deadline-Ms`` the client has said when an answer stops being useful, so the scan gets its
+503 when the bound runs out.
 
 Everything here runs on the event loop thread (no locks): slots are handed over in FIFO order.
 """
@@ -29,7 +30,7 @@ from app.errors import InvalidParameter, Overloaded
 #: Largest ``X-Deadline-Ms`` accepted (one hour).
 MAX_DEADLINE_MS = 3_600_000
 #: An admitted scan without ``X-Deadline-Ms`` waits at most this many times its bound.
-HARD_WAIT_FACTOR = 5.0
+HARD_WAIT_FACTOR = 2.0  # with the default 100 ms bound: 200 ms
 
 
 def parse_deadline_ms(value: str | None) -> float | None:

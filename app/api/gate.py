@@ -29,7 +29,7 @@ from starlette.datastructures import Headers, State
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from app.api.admission import Admission, parse_deadline_ms
-from app.api.metrics import REJECTED, count_error
+from app.api.metrics import REJECTED, ROUTE_PATH, count_error, request_state
 from app.errors import LidarSegError, Overloaded
 from app.formats import format_for_media_type
 
@@ -61,6 +61,7 @@ class AdmissionGate:
             admission: Admission | None = getattr(self.state, "admission", None)
             refused = None if admission is None else refusal_for(admission, Headers(scope=scope))
             if refused is not None:
+                request_state(scope)[ROUTE_PATH] = GATED_PATH  # for the request log/metrics
                 REJECTED.labels("expected_wait").inc()
                 count_error("overloaded")
                 await _send_refusal(send, refused)

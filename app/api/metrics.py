@@ -87,6 +87,8 @@ REJECTED = Counter(
 NO_PROFILE = "none"
 #: The ``endpoint`` label of requests that matched no route.
 UNMATCHED = "unmatched"
+#: ``request.state`` key: the route template of a request answered before the router ran.
+ROUTE_PATH = "route_path"
 
 _profile_lock = threading.Lock()
 _profile_shown: dict[str, str] = {}  # profile -> version label currently set to 1
@@ -186,7 +188,8 @@ class ObservabilityMiddleware:
         finally:
             duration = time.perf_counter() - start
             route = scope.get("route")
-            endpoint = str(getattr(route, "path", "") or UNMATCHED)
+            # A request answered before routing (the admission gate) names its route itself.
+            endpoint = str(getattr(route, "path", "") or state.get(ROUTE_PATH) or UNMATCHED)
             profile = str(state.get("profile") or NO_PROFILE)
             method = str(scope.get("method", ""))
             REQUESTS.labels(endpoint, method, str(status)).inc()

@@ -24,17 +24,17 @@ def test_an_admitted_scan_without_deadline_gets_its_slot_after_its_bound() -> No
     HARD_WAIT_FACTOR times) instead of a late 503."""
 
     async def main() -> float:
-        adm = Admission(slots=1, max_wait_s=0.05, max_waiting=8, prior_service_s=0.001)
+        adm = Admission(slots=1, max_wait_s=0.2, max_waiting=8, prior_service_s=0.001)
         first = adm.admit()
         slot = await adm.acquire(first)
         second = adm.admit()
         loop = asyncio.get_running_loop()
-        loop.call_later(0.12, adm.release, slot, 0.12)  # the first scan takes 120 ms
+        loop.call_later(0.28, adm.release, slot, 0.28)  # the first scan takes 280 ms
         assert await adm.acquire(second) == slot
         return second.waited_s
 
     waited = asyncio.run(main())
-    assert 0.1 <= waited < 0.05 * HARD_WAIT_FACTOR
+    assert 0.25 <= waited < 0.2 * HARD_WAIT_FACTOR
 
 
 def test_an_admitted_scan_waits_no_longer_than_the_backstop() -> None:

@@ -32,6 +32,8 @@ def test_the_gate_answers_a_refused_scan_before_the_route(client: TestClient,
     assert resp.headers["X-Request-ID"]  # the observability middleware saw it
     assert "connection" not in resp.headers  # keep-alive: the unread body is discarded
     assert _rejected() == before + 1
+    assert REGISTRY.get_sample_value(
+        "lidarseg_requests_total", {"endpoint": "/segment", "method": "POST", "status": "503"})
     # The same scan with time to spare is labelled.
     ok = client.post("/segment", params={"sensor": OUSTER}, content=kitti_bytes(sim.scan),
                      headers={"Content-Type": OCTET, "X-Deadline-Ms": "60000"})
