@@ -254,13 +254,14 @@ def labelled_stats(d: LabelledScan, pfs: Sequence[PointFeatures], masks: Sequenc
     member = np.full(len(d.scan), np.uint32(1 << (n_sub - 1)), dtype=np.uint32)
     for k, (train, _) in enumerate(masks):
         member[train] |= np.uint32(1 << k)
-    samples = []
+    parts = []
     for p, pf in enumerate(pfs):
         known, lp = labelled_rows(pf, d.labels, cfg)
         keys = row_keys(digest, cfg.seed, p, len(lp))
-        samples.append(RowSample.of_rows(cfg.max_rows_per_class, n_sub, pf.matrix[known],
-                                         lp[known], keys[known], member[pf.points[known]]))
-    sample = RowSample.empty(cfg.max_rows_per_class, n_sub, len(cfg.features)).merge(*samples)
+        parts.append((pf.matrix[known], lp[known], keys[known], member[pf.points[known]]))
+    # Every grouping's rows in one sample (one sort: the bottom-k of their union).
+    x, y, keys, bits = (np.concatenate(c) for c in zip(*parts, strict=True))
+    sample = RowSample.of_rows(cfg.max_rows_per_class, n_sub, x, y, keys, bits)
     valid = d.labels[d.features.valid]
     ids, counts = np.unique(valid[valid != 0], return_counts=True)
     entry = {"source": d.source, "points": len(d.scan),

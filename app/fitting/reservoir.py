@@ -124,8 +124,9 @@ class RowSample:
         store the rest in (class, key) order."""
         if self.y.size == 0:
             return self
-        order = np.lexsort((self.keys, self.y))
-        x, y, keys, member = self.x[order], self.y[order], self.keys[order], self.member[order]
+        by_key = np.argsort(self.keys)
+        order = by_key[np.argsort(self.y[by_key], kind="stable")]  # by class, then key
+        y, member = self.y[order], self.member[order]
         # Start of each row's class segment (rows are sorted by class).
         starts = np.flatnonzero(np.r_[True, y[1:] != y[:-1]])
         seg = np.repeat(starts, np.diff(np.r_[starts, y.size]))
@@ -138,7 +139,8 @@ class RowSample:
             rank = cs - before  # 1-based rank of an inside row within its class
             keep[inside & (rank <= self.capacity)] |= bit
         used = keep != 0
-        self.x, self.y, self.keys, self.member = x[used], y[used], keys[used], keep[used]
+        sel = order[used]  # one gather of the rows kept (the feature rows are most bytes)
+        self.x, self.y, self.keys, self.member = self.x[sel], y[used], self.keys[sel], keep[used]
         return self
 
     def subset(self, s: int) -> tuple[F32, I64]:

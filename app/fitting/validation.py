@@ -83,6 +83,18 @@ def azimuth_sector_folds(
     folds: list[tuple[Mask, Mask]] = []
     for k in range(n_folds):
         test = fold_of == k
+        if n_sec == n_folds and guard_deg < width:
+            # contiguous blocks, a guard narrower than one: only the two neighbouring blocks
+            # can reach into it, so the distances are computed for their points only (the
+            # same expressions as below: the same masks, a fraction of the work).
+            lo, hi = k * width, (k + 1) * width
+            train = ~test
+            near = np.flatnonzero((sector == (k - 1) % n_sec) | (sector == (k + 1) % n_sec))
+            r = rel[near]
+            d = np.minimum(np.mod(lo - r, 360.0), np.mod(r - hi, 360.0))
+            train[near[d < guard_deg]] = False
+            folds.append((train, test))
+            continue
         # distance to the nearest test sector: through this sector's start or its end
         prev_test = ((sector - 1) % n_sec) % n_folds == k
         next_test = ((sector + 1) % n_sec) % n_folds == k
