@@ -26,12 +26,12 @@ import argparse
 import asyncio
 import contextlib
 import json
+import multiprocessing
 import os
 import re
 import shutil
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Coroutine
 from pathlib import Path
@@ -47,6 +47,9 @@ REPO = Path(__file__).resolve().parents[1]
 OS1 = "rellis3d/os1/000001.bin"
 OCTET = "application/octet-stream"
 MIB = 1 << 20
+
+#: Requests sent this long after the clients' common start are also reported on their own.
+STEADY_AFTER_S = 1.0
 
 #: (name, key path in the result, comparison, bound).
 TARGETS: tuple[tuple[str, str, str, float], ...] = (
@@ -85,34 +88,50 @@ def percentiles(values: list[float]) -> dict[str, float]:
             "p99": round(float(p99), 2), "max": round(float(a.max()), 2)}
 
 
+def _probe(url: str, stop: Any, out: Any) -> None:
+    """The probe process: GET /healthz every 10 ms until ``stop`` is set; sends (latencies in
+    ms, failures) through ``out``."""
+    ms: list[float] = []
+    failures = 0
+    with httpx.Client(base_url=url, timeout=30) as http:
+        out.send("started")
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            try:
+                ok = http.get("/healthz").status_code == 200
+            except httpx.HTTPError:
+                ok = False
+            ms.append((time.perf_counter() - t0) * 1e3)
+            failures += not ok
+            time.sleep(0.01)
+    out.send((ms, failures))
+
+
 class HealthProbe:
-    """GET /healthz every 10 ms on its own connection, in a thread."""
+    """GET /healthz every 10 ms on its own connection, in its own process: in a thread of the
+    clients' process it shared their GIL, and each side's wait for it counted as latency on the
+    other (Python switches threads every 5 ms)."""
 
     def __init__(self, url: str) -> None:
         self.url, self.failures = url, 0
         self.ms: list[float] = []
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        with httpx.Client(base_url=self.url, timeout=30) as http:
-            while not self._stop.is_set():
-                t0 = time.perf_counter()
-                try:
-                    ok = http.get("/healthz").status_code == 200
-                except httpx.HTTPError:
-                    ok = False
-                self.ms.append((time.perf_counter() - t0) * 1e3)
-                self.failures += not ok
-                time.sleep(0.01)
+        ctx = multiprocessing.get_context("spawn")
+        self._stop = ctx.Event()
+        self._recv, send = ctx.Pipe(duplex=False)
+        self._p = ctx.Process(target=_probe, args=(url, self._stop, send), daemon=True)
 
     def __enter__(self) -> HealthProbe:
-        self._t.start()
+        self._p.start()
+        # No phase starts before the probe does (a new interpreter takes ~0.5 s).
+        if self._recv.poll(60):
+            self._recv.recv()
         return self
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
-        self._t.join(30)
+        if self._recv.poll(60):
+            self.ms, self.failures = self._recv.recv()
+        self._p.join(30)
 
 
 def _tree_cpu(pid: int) -> float:
@@ -169,7 +188,11 @@ async def _clients(url: str, body: bytes, clients: int, duration_s: float,
     # context), which the first scans of the others waited for when each client made its own
     # (measured: the first 503s took 1.5 s).
     https = [httpx.AsyncClient(base_url=url, timeout=60, limits=limits) for _ in range(clients)]
+    begin = time.perf_counter()
     end = time.monotonic() + duration_s
+    # (status, latency ms) of the requests sent after the first second: the clients all start
+    # at one instant, and that first burst (every client's 2 MiB at once) is reported apart.
+    later: list[tuple[int, float]] = []
 
     async def client(http: httpx.AsyncClient) -> None:
         nonlocal no_retry_after
@@ -183,6 +206,8 @@ async def _clients(url: str, body: bytes, clients: int, duration_s: float,
                     errors.append(repr(exc))
                     continue
                 dt = (time.perf_counter() - t0) * 1e3
+                if t0 - begin >= STEADY_AFTER_S:
+                    later.append((r.status_code, dt))
                 if r.status_code == 200:
                     ok_ms.append(dt)
                     timing = parse_server_timing(r.headers.get("server-timing", ""))
@@ -202,6 +227,9 @@ async def _clients(url: str, body: bytes, clients: int, duration_s: float,
             "errors": len(errors), "error_examples": errors[:3],
             "rejected_without_retry_after": no_retry_after,
             "ok_latency_ms": percentiles(ok_ms), "rejected_latency_ms": percentiles(rej_ms),
+            "after_first_second": {
+                "ok_latency_ms": percentiles([d for st, d in later if st == 200]),
+                "rejected_latency_ms": percentiles([d for st, d in later if st == 503])},
             # The server's own view of the 200s (Server-Timing): queue wait and pipeline.
             "ok_queue_ms": percentiles(queue_ms), "ok_pipeline_ms": percentiles(pipeline_ms),
             "ok_per_s": round(len(ok_ms) / duration_s, 1)}
@@ -293,6 +321,13 @@ def run(data: Path, store: Path, work: Path, *, clients: int = 64,
               f"{res['rejected_latency_ms'].get('max')} ms), {res['errors']} errors; /healthz "
               f"p99 {res['healthz_ms'].get('p99')} ms; peak RSS {res['peak_rss_mib']}",
               flush=True)
+        later = res["after_first_second"]
+        print(f"  after the first second: 200s p99 {later['ok_latency_ms'].get('p99')} ms, "
+              f"503s p50 {later['rejected_latency_ms'].get('p50')} max "
+              f"{later['rejected_latency_ms'].get('max')} ms; server-side 200s: queue p99 "
+              f"{res['ok_queue_ms'].get('p99')} ms, pipeline p99 "
+              f"{res['ok_pipeline_ms'].get('p99')} ms; refusals {res['rejected_by_reason']}; "
+              f"cores {res['cpu_cores']}", flush=True)
 
         if no_backoff:
             with HealthProbe(server.url) as probe:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import math
+import random
 import time
 from dataclasses import dataclass
 
@@ -70,19 +71,21 @@ class Admission:
         max_wait_s: the default bound on the wait for a slot (seconds).
         max_waiting: scans admitted but not yet holding a slot, at most.
         prior_service_s: service time assumed before any scan was measured (seconds).
+        rng: draws the ``Retry-After`` of capacity refusals (:meth:`retry_after_s`).
     """
 
     #: Weight of the newest scan in the running service-time estimate.
     EWMA_WEIGHT = 0.2
 
     def __init__(self, slots: int, max_wait_s: float, max_waiting: int,
-                 prior_service_s: float = 0.03) -> None:
+                 prior_service_s: float = 0.03, rng: random.Random | None = None) -> None:
         if slots < 1 or max_waiting < 0 or max_wait_s <= 0:
             raise ValueError("slots >= 1, max_waiting >= 0 and max_wait_s > 0 are required")
         self.slots = slots
         self.max_wait_s = max_wait_s
         self.max_waiting = max_waiting
         self.service_s = prior_service_s
+        self._rng = rng or random.Random()
         self._free: list[int] = list(range(slots - 1, -1, -1))
         self._waiters: collections.deque[asyncio.Future[int]] = collections.deque()
         #: Admitted scans not yet holding a slot (their bodies may still be arriving).
@@ -106,11 +109,24 @@ class Admission:
             return 0.0
         return (ahead - self.slots + 1) * self.service_s / self.slots
 
+    def retry_after_s(self, expected_s: float) -> int:
+        """``Retry-After`` of a capacity refusal: whole seconds, drawn uniformly from
+        ``[n, 2n + 1]`` with ``n = ceil(max(1, expected_s))``, so that the clients refused
+        together do not all come back together.
+
+        Measured (issue 15, 64 clients honouring ``Retry-After: 1``): the clients refused in
+        one burst came back in one burst every ~1.1 s, ~60 at a time, and that burst's 503s
+        took 140 ms (p50) to reach them (60 bodies of 2 MiB to receive and discard at once),
+        the 200s answered during it 250-290 ms, against 6-20 ms and 60-110 ms between bursts.
+        """
+        n = math.ceil(max(1.0, expected_s))
+        return self._rng.randint(n, 2 * n + 1)
+
     def _refuse(self, expected_s: float, bound_s: float) -> Overloaded:
         return Overloaded(
             f"the server is at capacity: this scan would wait about {expected_s * 1e3:.0f} ms "
             f"for the pipeline, more than the {bound_s * 1e3:.0f} ms allowed; retry later",
-            retry_after_s=math.ceil(max(1.0, expected_s)),
+            retry_after_s=self.retry_after_s(expected_s),
         )
 
     # ------------------------------------------------------------------ protocol
@@ -189,7 +205,7 @@ class Admission:
                 raise Overloaded(
                     f"the server is at capacity: this scan waited {waited * 1e3:.0f} ms for the "
                     "pipeline without getting it; retry later",
-                    retry_after_s=math.ceil(max(1.0, self.expected_wait_s())),
+                    retry_after_s=self.retry_after_s(self.expected_wait_s()),
                 )
             ticket.slot = fut.result()
             return ticket.slot

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import random
 
 import pytest
 
@@ -81,3 +82,10 @@ def test_slots_go_to_waiters_in_arrival_order() -> None:
         return order
 
     assert asyncio.run(main()) == [0, 1, 2, 3]
+
+
+def test_retry_after_of_capacity_refusals_is_spread() -> None:
+    adm = Admission(slots=1, max_wait_s=0.1, max_waiting=8, prior_service_s=0.06,
+                    rng=random.Random(0))
+    assert {adm.retry_after_s(0.2) for _ in range(200)} == {1, 2, 3}
+    assert {adm.retry_after_s(2.5) for _ in range(400)} == set(range(3, 8))
