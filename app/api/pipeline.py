@@ -81,11 +81,22 @@ class Pipeline(Protocol):
 
 
 def default_slots(settings: Settings) -> int:
-    """``settings.pipeline_slots``, else the usable cores shared by the server's workers."""
+    """``settings.pipeline_slots``, else the usable cores shared by the server's workers, but
+    at least 2 per worker (never more than the cores).
+
+    Why at least 2: the kernel hands each new connection to whichever worker accepts first,
+    so keep-alive clients are not spread evenly, and a worker cannot lend its slots to another.
+    Measured (issue 15, 2 workers x 4 keep-alive clients, OS1-64, 2 cores): with one slot per
+    worker 27-39 scans/s and 0.75 core idle (the busier worker's slot had a queue while the
+    other core waited); with two, 50-53 scans/s and 0.04 core idle. The slots are below the
+    event loops' priority (:data:`app.api.slot.SLOT_NICE`), so the extra ones only share cores
+    that would otherwise idle.
+    """
     if settings.pipeline_slots is not None:
         return settings.pipeline_slots
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, (cores or 1) // settings.server_workers)
+    cores = max(1, cores or 1)
+    return min(cores, max(2, cores // settings.server_workers))
 
 
 def process_cpu_s(pid: int) -> float:

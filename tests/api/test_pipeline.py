@@ -183,3 +183,14 @@ def test_answers_through_shared_memory_and_the_pipe_equal_the_in_process_ones(
     monkeypatch.setattr(slot_module, "slot_main", _slot_with_small_shared_memory)
     with TestClient(create_app(settings)) as c:
         assert _answers(c, bodies[1:2]) == expected[1:2]
+
+
+@pytest.mark.parametrize(("cores", "workers", "slots"),
+                         [(1, 1, 1), (2, 1, 2), (2, 2, 2), (2, 4, 2), (8, 2, 4), (8, 1, 8)])
+def test_default_slots_are_at_least_two_per_worker_and_at_most_the_cores(
+    monkeypatch: pytest.MonkeyPatch, store_dir: Path, cores: int, workers: int, slots: int,
+) -> None:
+    monkeypatch.setattr(pipeline_module.os, "sched_getaffinity", lambda pid: set(range(cores)))
+    settings = make_settings(store_dir, server_workers=workers)
+    assert pipeline_module.default_slots(settings) == slots
+    assert pipeline_module.default_slots(make_settings(store_dir, pipeline_slots=3)) == 3
