@@ -108,10 +108,7 @@ class FusedPlan:
         h.update(json.dumps(self.cfg.to_dict(), sort_keys=True, default=str).encode())
         h.update(json.dumps(self.folds.to_dict(), sort_keys=True).encode())
         h.update(self.ontology.encode())
-        base = self.base_files or {}
-        for name in sorted(base):
-            if name not in (PROFILE_FILE, Q_FILE, "report.json", "checksums.json"):
-                h.update(name.encode() + hashlib.sha256(base[name]).digest())
+        hash_base_files(h, self.base_files)
         return h.hexdigest()
 
 
@@ -245,6 +242,33 @@ def load_scan(item: ScanItem, plan: ScanPlan) -> LabelledScan:
                         what=f"scan {item.name}")
 
 
+def load_job(job: tuple[ScanItem, str],
+             plan: ScanPlan) -> tuple[ScanItem, str, LabelledScan] | ScanFailure:
+    """(item, content key, featurised scan) of a job, or why it cannot be used."""
+    item, digest = job
+    try:
+        return item, digest, load_scan(item, plan)
+    except LidarSegError as exc:
+        return ScanFailure.of(item, exc)
+
+
+def base_reflectivity(d: LabelledScan, plan: ScanPlan) -> np.ndarray:
+    """(N,) ρ̂ of a featurised scan with the base version's α model (NaN where unselected)."""
+    _, base = _segmenters(plan)
+    assert base is not None, "the plan has no base version"
+    return reflectivity(d.features, base.alpha_model,
+                        float(np.deg2rad(plan.profile.alpha_max_deg)))
+
+
+def hash_base_files(h: Any, base_files: Mapping[str, bytes] | None) -> None:
+    """Add the base version's model files (not its profile, Q(r) or report: hashed apart or
+    irrelevant) to a plan digest."""
+    base = base_files or {}
+    for name in sorted(base):
+        if name not in (PROFILE_FILE, Q_FILE, "report.json", "checksums.json"):
+            h.update(name.encode() + hashlib.sha256(base[name]).digest())
+
+
 def labelled_stats(d: LabelledScan, pfs: Sequence[PointFeatures], masks: Sequence[
         tuple[np.ndarray, np.ndarray]], digest: str, plan: FusedPlan) -> ScanStats:
     """Pass-1 statistics of one featurised scan (``pfs``: its feature groupings; ``masks``:
@@ -280,11 +304,10 @@ def extra_stats(d: LabelledScan, pfs: Sequence[PointFeatures], plan: FusedPlan) 
 
 def scan_stats(job: tuple[ScanItem, str], plan: FusedPlan) -> ScanStats | ScanFailure:
     """Pass 1 of one (item, content key): see the module docstring."""
-    item, digest = job
-    try:
-        d = load_scan(item, plan)
-    except LidarSegError as exc:
-        return ScanFailure.of(item, exc)
+    loaded = load_job(job, plan)
+    if isinstance(loaded, ScanFailure):
+        return loaded
+    item, digest, d = loaded
     cfg = plan.cfg
     pfs = [compute_features(d.scan.xyz, d.features, d.features.grid, cfg.params, cfg.features,
                             phase=p) for p in phases(d.features.grid, cfg.params)]
@@ -296,8 +319,7 @@ def scan_stats(job: tuple[ScanItem, str], plan: FusedPlan) -> ScanStats | ScanFa
         # The base mode table was not fitted on these scans: its score on the pooled
         # held-out parts is a held-out score, on exactly the points the fused model gets.
         tests = np.logical_or.reduce([t for _, t in masks])
-        rho = reflectivity(d.features, base.alpha_model,
-                           float(np.deg2rad(plan.profile.alpha_max_deg)))
+        rho = base_reflectivity(d, plan)
         stats.base = ProtocolScorers(plan.profile.near_range_m, plan.semantickitti).add(
             d.labels, predict_modes(base.classifier.table, d.features, rho), d.features.rng,
             tests, d.truth)
@@ -307,11 +329,10 @@ def scan_stats(job: tuple[ScanItem, str], plan: FusedPlan) -> ScanStats | ScanFa
 def scan_scores(job: tuple[ScanItem, str], plan: FusedPlan,
                 models: Sequence[FusedMLPClassifier | None]) -> ScanScores | ScanFailure:
     """Pass 2 of one (item, content key): every fold's model on its held-out part."""
-    item, _ = job
-    try:
-        d = load_scan(item, plan)
-    except LidarSegError as exc:
-        return ScanFailure.of(item, exc)
+    loaded = load_job(job, plan)
+    if isinstance(loaded, ScanFailure):
+        return loaded
+    item, _, d = loaded
     cfg = plan.cfg
     served = phases(d.features.grid, cfg.params)[0]
     pf = compute_features(d.scan.xyz, d.features, d.features.grid, cfg.params, cfg.features,

@@ -19,23 +19,23 @@ from typing import Any
 
 import numpy as np
 
-from app.errors import BadInput, InvalidParameter, LidarSegError
+from app.errors import BadInput, InvalidParameter
 from app.fitting.cluster import InProcessMapper, ScanMapper
 from app.fitting.fit_cache import FitCache, array_json, cache_key, json_array
 from app.fitting.fused_stream import (
     Progress,
     ScanFailure,
-    _segmenters,
-    load_scan,
+    base_reflectivity,
+    hash_base_files,
+    load_job,
     run_pass,
 )
-from app.fitting.labelled import FoldSpec, predict_modes, reflectivity, validation_header
+from app.fitting.labelled import FoldSpec, predict_modes, validation_header
 from app.fitting.modes import ModeTableFitter
 from app.fitting.protocols import ProtocolScorers
 from app.fitting.scans import ScanItem
 from app.fitting.stats import ClassHistograms
 from app.pipeline.classify import ModeTable
-from app.pipeline.segmenter import PROFILE_FILE, Q_FILE
 from app.profiles import PAPER_CLASSES, QModel, SensorProfile
 
 
@@ -59,9 +59,7 @@ class ModesPlan:
         h.update(self.q.model_dump_json().encode() if self.q is not None else b"-")
         h.update(json.dumps(self.folds.to_dict(), sort_keys=True).encode())
         h.update(self.ontology.encode())
-        for name in sorted(self.base_files):
-            if name not in (PROFILE_FILE, Q_FILE, "report.json", "checksums.json"):
-                h.update(name.encode() + hashlib.sha256(self.base_files[name]).digest())
+        hash_base_files(h, self.base_files)
         return h.hexdigest()
 
 
@@ -109,15 +107,12 @@ def _with_histograms(hist: dict[str, Any], allow_missing: bool) -> ModeTableFitt
 
 def mode_scan_stats(job: tuple[ScanItem, str], plan: ModesPlan) -> ModeStats | ScanFailure:
     """Pass 1 of one (item, content key)."""
-    item, _ = job
-    try:
-        d = load_scan(item, plan)
-    except LidarSegError as exc:
-        return ScanFailure.of(item, exc)
-    _, base = _segmenters(plan)
-    assert base is not None
+    loaded = load_job(job, plan)
+    if isinstance(loaded, ScanFailure):
+        return loaded
+    item, _, d = loaded
     f = d.features
-    rho = reflectivity(f, base.alpha_model, float(np.deg2rad(plan.profile.alpha_max_deg)))
+    rho = base_reflectivity(d, plan)
     masks = plan.folds.masks(d.scan.xyz, item.recording)
     folds = []
     for train, _ in masks:
@@ -135,15 +130,11 @@ def mode_scan_stats(job: tuple[ScanItem, str], plan: ModesPlan) -> ModeStats | S
 def mode_scan_scores(job: tuple[ScanItem, str], plan: ModesPlan,
                      tables: Sequence[ModeTable | None]) -> ModeScores | ScanFailure:
     """Pass 2 of one (item, content key): every fold's table on its held-out part."""
-    item, _ = job
-    try:
-        d = load_scan(item, plan)
-    except LidarSegError as exc:
-        return ScanFailure.of(item, exc)
-    _, base = _segmenters(plan)
-    assert base is not None
-    rho = reflectivity(d.features, base.alpha_model,
-                       float(np.deg2rad(plan.profile.alpha_max_deg)))
+    loaded = load_job(job, plan)
+    if isinstance(loaded, ScanFailure):
+        return loaded
+    item, _, d = loaded
+    rho = base_reflectivity(d, plan)
     sc = ProtocolScorers(plan.profile.near_range_m, plan.semantickitti)
     for table, (_, test) in zip(tables, plan.folds.masks(d.scan.xyz, item.recording),
                                 strict=True):
