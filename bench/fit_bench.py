@@ -7,7 +7,7 @@ as a child process on a private copy of ``model_store/`` (nothing is published i
 store). Measured per run:
 
 * peak RSS of the fit's process tree (the command and any Dask worker processes, sampled every
-  50 ms; the largest sum seen),
+  100 ms; the largest sum seen),
 * the report's stage times (``streaming.stage_seconds``): ``featurise`` (pass 1: read,
   featurise, sample rows), ``fit`` (the fold models and the shipped one), ``score`` (pass 2),
 * foreign CPU: cores used by processes outside the fit's tree during it (other jobs on the
@@ -64,8 +64,12 @@ def run_fit(store: Path, scans: Path, sensor: str, *, workers: int | None = None
         env = {**os.environ, **SINGLE} if one_core or workers is not None else dict(os.environ)
         busy0 = _busy()
         t0 = time.perf_counter()
+        # Output to files, not pipes: the progress bars of a long fit would fill a pipe that
+        # is read only at the end, and the fit would block writing to it.
+        out_f = open(Path(tmp) / "stdout", "w+")  # noqa: SIM115 - closed below
+        err_f = open(Path(tmp) / "stderr", "w+")  # noqa: SIM115
         proc = subprocess.Popen(
-            cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cmd, cwd=ROOT, env=env, stdout=out_f, stderr=err_f, text=True,
             preexec_fn=(lambda: os.sched_setaffinity(0, {0})) if one_core else None,
         )
         ps = psutil.Process(proc.pid)
@@ -81,10 +85,15 @@ def run_fit(store: Path, scans: Path, sensor: str, *, workers: int | None = None
                 except psutil.Error:
                     continue
             peak = max(peak, rss)
-            time.sleep(0.05)
-        out, err = proc.communicate()
+            time.sleep(0.1)
+        proc.wait()
         wall = time.perf_counter() - t0
         busy = _busy() - busy0
+        for f in (out_f, err_f):
+            f.seek(0)
+        out, err = out_f.read(), err_f.read()
+        out_f.close()
+        err_f.close()
     if proc.returncode != 0:
         raise RuntimeError(f"fit failed ({proc.returncode}): {err[-2000:]}")
     result = json.loads(out)

@@ -92,6 +92,17 @@ class ScanStructure:
         return f"an unorganised scan of {self.points} points"
 
 
+def _has_return(xyz: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
+    """(N,) bool: the range is finite and > 0, i.e. every coordinate is finite and one is not
+    zero (exactly the points :func:`_ranges` gives a finite positive range: float32 squares
+    neither overflow nor underflow in float64), without computing the ranges."""
+    x, y, z = (np.asarray(xyz)[:, i] for i in range(3))
+    # Column by column: numpy's reductions along a length-3 axis cost ~7 ms per 131k points.
+    out: npt.NDArray[np.bool_] = (np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+                                  & ((x != 0) | (y != 0) | (z != 0)))
+    return out
+
+
 def _ranges(xyz: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
     x = xyz.astype(np.float64)
     with np.errstate(invalid="ignore", over="ignore"):
@@ -149,8 +160,7 @@ def measure(scan: Scan, profiles: Iterable[SensorProfile] = ()) -> ScanStructure
     """The structure of ``scan`` (see the module docstring); ``profiles`` add grid shapes."""
     xyz = scan.xyz
     n = len(scan)
-    rng = _ranges(xyz)
-    finite = np.isfinite(rng) & (rng > 0)
+    finite = _has_return(xyz)
     returns = int(np.count_nonzero(finite))
     if returns == 0:
         return ScanStructure(n, 0)
@@ -167,6 +177,7 @@ def measure(scan: Scan, profiles: Iterable[SensorProfile] = ()) -> ScanStructure
         rings = ring_elevations(ring, xyz)
         if rings is not None:
             return ScanStructure(n, returns, ring_elevations=rings)
+    rng = _ranges(xyz)  # only a plain cloud needs every range (~4 ms per 131k points)
     far = np.flatnonzero(finite & (rng > CLOUD_MIN_RANGE_M) & np.isfinite(xyz[:, 2]))
     if far.size > CLOUD_MAX_SAMPLES:
         far = far[:: far.size // CLOUD_MAX_SAMPLES + 1]
