@@ -20,6 +20,7 @@ import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import schemathesis
@@ -43,8 +44,20 @@ pytestmark = pytest.mark.e2e
 
 #: Examples per operation and generation mode (~1,000 requests in all, ~20 s on 2 cores).
 MAX_EXAMPLES = 50
+
+
+@schemathesis.check
+def not_a_server_error_but_overload(ctx: Any, response: Any, case: Any) -> bool | None:
+    """No 5xx, except the documented 503 with ``Retry-After`` (SPEC "Load"): the answer to an
+    ``X-Deadline-Ms`` the server cannot meet, which the fuzzer generates (e.g. 6 ms)."""
+    headers = {k.lower() for k in response.headers}
+    if response.status_code == 503 and "retry-after" in headers:
+        return None
+    return not_a_server_error(ctx, response, case)
+
+
 CHECKS = [
-    not_a_server_error,
+    not_a_server_error_but_overload,
     status_code_conformance,
     content_type_conformance,
     response_headers_conformance,
@@ -138,4 +151,5 @@ def test_server_survived_the_fuzzing(fuzz_server: Server) -> None:
           + (f", {time.monotonic() - _started[0]:.1f} s" if _started else ""))
     if _started:  # the fuzzing ran in this session: it really reached the server
         assert sum(statuses.values()) >= 10 * len(CASES)
-        assert not [s for s in statuses if s >= 500], statuses
+        # 503s are the deadline refusals above (each with Retry-After, checked there).
+        assert not [s for s in statuses if s >= 500 and s != 503], statuses
