@@ -332,26 +332,17 @@ def _bar_write(bar: Any, text: str) -> None:
         print(text, file=sys.stderr)
 
 
-def _progress(items: Sequence[Any], desc: str, *, enabled: bool,
-              unit: str = "scan") -> Iterable[Any]:
-    """``items`` wrapped in a progress bar on stderr when ``enabled``."""
+def _progress(items: Iterable[Any], desc: str, *, enabled: bool = True,
+              unit: str = "scan", total: int | None = None) -> Iterable[Any]:
+    """``items`` wrapped in a progress bar on stderr when ``enabled`` (``total``: the length
+    of an iterator that has none)."""
     if not enabled:
         return items
     try:
         from tqdm import tqdm
     except ImportError:
         return items
-    return tqdm(items, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
-
-
-def _progress_total(items: Any, total: int, desc: str) -> Any:
-    """A progress bar over an iterator of known length (on stderr; none without tqdm)."""
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return items
-    return tqdm(items, total=total, desc=desc, unit="scan", file=sys.stderr,
-                dynamic_ncols=True)
+    return tqdm(items, total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -497,7 +488,7 @@ def _fit_streamed(args: argparse.Namespace, report_dir: Path | None, t0: float) 
         result = refit(
             args.sensor, [], activate=args.activate, ontology=args.ontology, items=items,
             mapper=mapper, cache=cache, skip_bad=args.skip_bad,
-            progress=lambda it, n, what: _progress_total(it, n, what))
+            progress=lambda it, n, what: _progress(it, what, total=n))
     finally:
         mapper.close()
     skipped = result.get("skipped") or []

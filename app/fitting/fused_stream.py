@@ -382,7 +382,6 @@ class FusedFit:
     scans: int = 0
     cache_hits: int = 0
     where: str = "in-process"
-    fit_seconds: float = 0.0
     #: Wall seconds of each stage: featurise (pass 1), fit (fold and final models), score.
     timing_s: dict[str, float] = field(default_factory=dict)
 
@@ -547,7 +546,7 @@ def fit_fused_streaming(
     return FusedFit(model, fused_validation(scores, plan, len(extra)), stats,
                     [f for _, f in bad + bad2], n_good,
                     (cache.hits - hits0) if cache is not None else 0,
-                    getattr(mapper, "description", "in-process"), fit_seconds,
+                    getattr(mapper, "description", "in-process"),
                     {"featurise": round(t_featurised - t_start, 2), "fit": round(fit_seconds, 2),
                      "score": round(time.perf_counter() - t0 - fit_seconds, 2)})
 
@@ -597,6 +596,6 @@ def fused_model_entry(
         "training_rows": {class_name(int(c)): int(n)
                           for c, n in zip(model.classes_, model.class_counts_, strict=True)},
         "weights_sha256": manifest["weights_sha256"],
-        "fit_seconds": round(fit.fit_seconds, 1),
+        "fit_seconds": round(fit.timing_s.get("fit", 0.0), 1),
     }
     return model.to_onnx(manifest), entry
