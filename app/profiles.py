@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.errors import InvalidParameter
 from app.pipeline.kernels.points import box_members
-from app.scan import Grid, GridOrder
+from app.scan import Grid, GridOrder, IntensityEvidence, intensity_evidence
 from app.sensors.layout import BeamLayout
 
 #: RELLIS-3D semantic ids of the paper's five classes, in the paper's order.
@@ -217,21 +217,21 @@ class SensorProfile(_Frozen):
             raise ValueError("min_range_m must be below max_range_m")
         return self
 
-    def detect_intensity_scale(self, intensity: npt.NDArray[np.float32]) -> float:
+    def detect_intensity_scale(self, intensity: npt.NDArray[np.float32],
+                               evidence: IntensityEvidence | None = None) -> float:
         """Factor that brings ``intensity`` to ``intensity_units``.
 
         A normalised scale ``s`` is recognised when every finite value lies in [0, 1] and
         ``value * s`` is (within float32 rounding) an integer: raw sensor counts divided by s.
-        Returns 1.0 when the values already look raw.
+        Returns 1.0 when the values already look raw. ``evidence``: ``intensity``'s, when the
+        caller has it already (:func:`app.scan.intensity_evidence`).
         """
-        fin = np.isfinite(intensity)
-        finite = intensity if fin.all() else intensity[fin]  # no copy in the common case
-        if finite.size == 0 or float(finite.max(initial=0.0)) > 1.0 or finite.min() < 0:
+        ev = evidence if evidence is not None else intensity_evidence(intensity)
+        if ev.count == 0 or ev.peak > 1.0 or ev.low < 0:
             return 1.0
-        nonzero = finite[finite > 0]
-        if nonzero.size == 0:
+        sample = ev.nonzero_sample
+        if sample.size == 0:
             return 1.0
-        sample = nonzero[:: max(1, nonzero.size // 4096)].astype(np.float64)
         if np.all(sample == np.round(sample)):
             return 1.0  # already integral raw values (e.g. only 0 and 1): nothing to undo
         for s in self.normalized_scales:

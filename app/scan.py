@@ -62,12 +62,15 @@ class Scan:
         intensity: (N,) float32, in the units the file carried (the profile converts them).
         grid: range-image organisation when known, else None (unorganised).
         extra: other per-point fields by name, each (N,) (e.g. ``ring``, ``time``).
+        grid_checked: ``grid`` was found by the range-image check (the routing's), so the
+            segmenter need not check it again (~0.9 ms per OS1-64 scan).
     """
 
     xyz: FloatArray
     intensity: FloatArray
     grid: Grid | None = None
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+    grid_checked: bool = False
 
     def __post_init__(self) -> None:
         xyz = np.asarray(self.xyz)
@@ -95,9 +98,10 @@ class Scan:
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
 
-    def with_grid(self, grid: Grid | None) -> Scan:
-        """The same points with another organisation (no copy of the arrays)."""
-        return Scan(self.xyz, self.intensity, grid, self.extra)
+    def with_grid(self, grid: Grid | None, *, checked: bool = False) -> Scan:
+        """The same points with another organisation (no copy of the arrays); ``checked``:
+        the point order was found to form ``grid``."""
+        return Scan(self.xyz, self.intensity, grid, self.extra, checked and grid is not None)
 
 
 def mask_impossible_intensity(scan: Scan, limit: float) -> Scan:
@@ -122,4 +126,45 @@ def mask_impossible_intensity(scan: Scan, limit: float) -> Scan:
     if possible.all():
         return scan
     clean = np.where(possible, intensity, np.float32(np.nan)).astype(np.float32, copy=False)
-    return Scan(scan.xyz, clean, scan.grid, scan.extra)
+    return Scan(scan.xyz, clean, scan.grid, scan.extra, scan.grid_checked)
+
+
+#: Values sampled (evenly spaced) for the integrality tests of :class:`IntensityEvidence`.
+INTENSITY_SAMPLES = 4096
+
+
+@dataclass(frozen=True)
+class IntensityEvidence:
+    """What a scan's intensity values say of their units, computed once per scan and shared
+    by the routing's unit checks and every profile's scale detection (each pass over the
+    values costs ~0.3 ms per OS1-64 scan; it was made once per profile and again for the
+    segmenter).
+
+    Attributes:
+        count: finite values. low, peak: their minimum and maximum (0 when none).
+        integral: the evenly spaced sample of the finite values is all integers.
+        nonzero_sample: (<= 4096,) float64, evenly spaced finite values > 0.
+    """
+
+    count: int
+    peak: float
+    integral: bool
+    low: float = 0.0
+    nonzero_sample: npt.NDArray[np.float64] = field(
+        default_factory=lambda: np.zeros(0, dtype=np.float64))
+
+
+def intensity_evidence(intensity: npt.NDArray[np.float32]) -> IntensityEvidence:
+    """The :class:`IntensityEvidence` of (N,) float32 ``intensity`` (NaN = no value)."""
+    fin = np.isfinite(intensity)
+    v = intensity if fin.all() else intensity[fin]  # no copy in the common case
+    if v.size == 0:
+        return IntensityEvidence(0, 0.0, True)
+    sample = v[:: max(1, v.size // INTENSITY_SAMPLES)]
+    nonzero = v[v > 0]
+    return IntensityEvidence(
+        count=int(v.size), peak=float(v.max()), integral=bool(np.all(sample == np.round(sample))),
+        low=float(v.min()),
+        nonzero_sample=nonzero[:: max(1, nonzero.size // INTENSITY_SAMPLES)].astype(np.float64),
+    )
+

@@ -106,19 +106,24 @@ class LidarSegService:
             # Impossible for every profile: must not sway the routing evidence either.
             widest = max((intensity_limit(p, intensity_scale) for p in profiles.values()),
                          default=np.inf)
-            decision = route(mask_impossible_intensity(scan, widest), profiles,
-                             intensity_scale=intensity_scale)
+            routed = mask_impossible_intensity(scan, widest)
+            decision = route(routed, profiles, intensity_scale=intensity_scale)
             seg = self.registry.get(decision.profile)
         else:
             seg = self.registry.get(sensor)
             # A scan that contradicts the named profile's beam layout or units is refused.
-            decision = check_explicit(
-                mask_impossible_intensity(scan, intensity_limit(seg.profile, intensity_scale)),
-                sensor, seg.profile, intensity_scale=intensity_scale)
+            routed = mask_impossible_intensity(
+                scan, intensity_limit(seg.profile, intensity_scale))
+            decision = check_explicit(routed, sensor, seg.profile,
+                                      intensity_scale=intensity_scale)
         if decision.grid is not None and scan.grid is None:
-            scan = scan.with_grid(decision.grid)  # e.g. an ouster-sdk (beam-major) frame
+            # e.g. an ouster-sdk (beam-major) frame
+            scan = scan.with_grid(decision.grid, checked=decision.grid_checked)
         scan = mask_impossible_intensity(scan, intensity_limit(seg.profile, intensity_scale))
-        return seg.segment(scan, intensity_scale=intensity_scale, ego_box=ego_box,
+        scale = intensity_scale
+        if scale is None and scan.intensity is routed.intensity:
+            scale = decision.intensity_scale  # detected from these very values
+        return seg.segment(scan, intensity_scale=scale, ego_box=ego_box,
                            min_confidence=min_confidence,
                            want_confidence=want_confidence), decision
 

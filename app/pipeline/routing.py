@@ -29,16 +29,10 @@ import numpy as np
 
 from app.errors import InvalidParameter, NoMatchingProfile
 from app.profiles import SensorProfile
-from app.scan import Grid, Scan
+from app.scan import Grid, IntensityEvidence, Scan, intensity_evidence
 from app.sensors.known import layout_of
 from app.sensors.layout import BeamLayout, Match, compare_cloud, compare_rows
-from app.sensors.structure import (
-    IntensityEvidence,
-    ScanStructure,
-    intensity_evidence,
-    measure,
-    units_compatible,
-)
+from app.sensors.structure import ScanStructure, measure, units_compatible
 
 #: How to register a sensor, appended to every refusal (the details are in ``candidates``).
 REGISTER_HINT = "register the sensor with POST /profiles or lidarseg profiles create"
@@ -51,12 +45,17 @@ class RoutingDecision:
     """Which profile a scan goes to and why (reported in the X-Routing header).
 
     ``grid``: the range-image layout the scan's point order forms (None: unorganised); the
-    caller attaches it to the scan before segmenting.
+    caller attaches it to the scan before segmenting. ``grid_checked``: it was found by the
+    range-image check (not given with the scan). ``intensity_scale``: the scale detected
+    from the routed scan's values for the chosen profile's units (None: not detected, e.g.
+    the client gave one), for the segmenter to reuse on the same values.
     """
 
     profile: str
     reason: str
     grid: Grid | None = None
+    grid_checked: bool = False
+    intensity_scale: float | None = None
 
 
 @dataclass(frozen=True)
@@ -69,6 +68,8 @@ class Assessment:
     units_ok: bool
     units_seen: str
     units: str
+    #: The scale that brings the scan's values to the profile's units (None: not detected).
+    intensity_scale: float | None = None
 
     @property
     def matches(self) -> bool:
@@ -114,18 +115,26 @@ def assess(
     """How ``scan`` (measured as ``structure``) fits the profile ``name``."""
     layout = layout_of(name, profile.layout)
     match = compare(structure, layout) if layout is not None else None
+    scale = None
     if check_units:
         ok, seen = units_compatible(profile, scan.intensity, evidence)
+        scale = profile.detect_intensity_scale(scan.intensity, evidence)
     else:
         ok, seen = True, "intensity scale given by the client"
-    return Assessment(name, layout, match, ok, seen, profile.intensity_units)
+    return Assessment(name, layout, match, ok, seen, profile.intensity_units, scale)
 
 
-def _no_returns_decision(profiles: Mapping[str, SensorProfile], grid: Grid | None,
+def _decision(name: str, reason: str, structure: ScanStructure,
+              assessment: Assessment | None = None) -> RoutingDecision:
+    return RoutingDecision(name, reason, structure.grid, structure.grid_checked,
+                           None if assessment is None else assessment.intensity_scale)
+
+
+def _no_returns_decision(profiles: Mapping[str, SensorProfile], structure: ScanStructure,
                          why: str) -> RoutingDecision:
     references = [n for n, p in profiles.items() if p.reference_profile is None]
     name = references[0] if references else next(iter(profiles))
-    return RoutingDecision(name, f"{why}: every point gets label 0", grid)
+    return _decision(name, f"{why}: every point gets label 0", structure)
 
 
 def _reason(structure: ScanStructure, chosen: Assessment, others: list[str]) -> str:
@@ -158,19 +167,19 @@ def route(
     evidence = intensity_evidence(scan.intensity)
     if structure.returns == 0 or evidence.count == 0:
         why = "no returns" if structure.returns == 0 else "no finite intensity"
-        return _no_returns_decision(profiles, structure.grid, why)
+        return _no_returns_decision(profiles, structure, why)
     found = [assess(n, p, structure, scan, evidence, check_units=intensity_scale is None)
              for n, p in profiles.items()]
     matches = [a for a in found if a.matches]
     if not matches and all(a.structure is None or a.structure.ok is None for a in found):
         # A handful of returns (a degenerate upload): no sensor can be told from them, and
         # refusing would not make them labelable; said so in the decision.
-        return _no_returns_decision(profiles, structure.grid,
+        return _no_returns_decision(profiles, structure,
                                     f"too few returns ({structure.returns}) to tell the sensor")
     if matches:
-        return RoutingDecision(matches[0].name,
-                               _reason(structure, matches[0], [a.name for a in matches[1:]]),
-                               structure.grid)
+        return _decision(matches[0].name,
+                         _reason(structure, matches[0], [a.name for a in matches[1:]]),
+                         structure, matches[0])
     raise NoMatchingProfile(
         _fit(f"no sensor profile matches this scan ({structure.describe()}); the candidates "
              f"say what each profile expects; {REGISTER_HINT}",
@@ -195,7 +204,7 @@ def check_explicit(
     structure = measure(scan, [profile])
     evidence = intensity_evidence(scan.intensity)
     if structure.returns == 0 or evidence.count == 0:
-        return RoutingDecision(name, "explicit", structure.grid)
+        return _decision(name, "explicit", structure)
     a = assess(name, profile, structure, scan, evidence, check_units=intensity_scale is None)
     # (what the profile expects, what was measured against it), the structure first.
     problems: list[tuple[str, str]] = []
@@ -215,7 +224,7 @@ def check_explicit(
                  f"the scan contradicts profile {name!r} (see candidates); {tail}"),
             [a.candidate()],
         )
-    return RoutingDecision(name, "explicit", structure.grid)
+    return _decision(name, "explicit", structure, a)
 
 
 def _fit(*variants: str) -> str:

@@ -234,7 +234,9 @@ class Segmenter:
     def organise(self, scan: Scan) -> Scan:
         """Attach the profile's range-image grid when the scan's point order really is one."""
         if scan.grid is not None:
-            return scan if grid_is_plausible(scan.xyz, scan.grid) else scan.with_grid(None)
+            if scan.grid_checked or grid_is_plausible(scan.xyz, scan.grid):
+                return scan
+            return scan.with_grid(None)
         grid = self.profile.match_grid(len(scan))
         if grid is not None and grid_is_plausible(scan.xyz, grid):
             return scan.with_grid(grid)

@@ -24,9 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from app.pipeline.geometry.estimate import grid_is_plausible
+from app.pipeline.geometry.estimate import grid_is_plausible, grid_sample
+from app.pipeline.kernels import checks as _checks
 from app.profiles import SensorProfile
-from app.scan import Grid, GridOrder, Scan
+from app.scan import Grid, GridOrder, IntensityEvidence, Scan, intensity_evidence
 from app.sensors.velodyne import ring_elevations
 
 OUSTER_SHAPES: tuple[tuple[int, int], ...] = tuple(
@@ -55,6 +56,9 @@ class ScanStructure:
     points: int
     returns: int
     grid: Grid | None = None
+    #: The grid was found by :func:`~app.pipeline.geometry.estimate.grid_is_plausible` (not
+    #: given with the scan), so a segmenter need not check it again.
+    grid_checked: bool = False
     row_elevations: npt.NDArray[np.float64] | None = None
     ring_elevations: npt.NDArray[np.float64] | None = None
     cloud_elevations: npt.NDArray[np.float64] | None = None
@@ -92,17 +96,6 @@ class ScanStructure:
         return f"an unorganised scan of {self.points} points"
 
 
-def _has_return(xyz: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
-    """(N,) bool: the range is finite and > 0, i.e. every coordinate is finite and one is not
-    zero (exactly the points :func:`_ranges` gives a finite positive range: float32 squares
-    neither overflow nor underflow in float64), without computing the ranges."""
-    x, y, z = (np.asarray(xyz)[:, i] for i in range(3))
-    # Column by column: numpy's reductions along a length-3 axis cost ~7 ms per 131k points.
-    out: npt.NDArray[np.bool_] = (np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
-                                  & ((x != 0) | (y != 0) | (z != 0)))
-    return out
-
-
 def _ranges(xyz: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
     x = xyz.astype(np.float64)
     with np.errstate(invalid="ignore", over="ignore"):
@@ -111,22 +104,21 @@ def _ranges(xyz: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
 
 
 def row_elevations(xyz: npt.NDArray[np.float32], grid: Grid) -> npt.NDArray[np.float64]:
-    """(rows,) float64 median elevation (degrees) of each row's returns, NaN without any.
+    """(rows,) float64 median elevation (degrees) of each row's returns beyond 2 m, NaN for a
+    row with fewer than 2.
 
-    Measured on every ``cols // 128``-th column (staggered columns are fine: a row is one beam).
+    Measured on every ``cols // 128``-th column (staggered columns are fine: a row is one beam),
+    in the grid check's compiled pass (0.2 ms per OS1-64 scan against 1.5 ms of numpy: a
+    median per row).
     """
-    stride = max(1, grid.cols // 128)
-    img = grid.to_image(np.asarray(xyz))[:, ::stride].astype(np.float64)
-    with np.errstate(invalid="ignore", over="ignore"):
-        r = np.sqrt(np.sum(img * img, axis=2))
-        el = np.degrees(np.arcsin(np.clip(img[..., 2] / np.where(r > 0, r, np.nan), -1, 1)))
+    med = np.empty(grid.rows, dtype=np.float64)
+    spread = np.empty(grid.rows, dtype=np.float64)
+    counts = np.empty(grid.rows, dtype=np.int64)
     # Beyond 2 m only: the beams' origins sit 1-3 cm off the sensor's (Ouster
     # lidar_origin_to_beam_origin), which tilts the elevation of near returns by up to ~1.5°.
-    el[~(np.isfinite(r) & (r > ROW_MIN_RANGE_M))] = np.nan
-    out = np.full(grid.rows, np.nan)
-    have = np.isfinite(el).sum(axis=1) >= 2
-    if have.any():
-        out[have] = np.nanmedian(el[have], axis=1)
+    _checks.row_elevation_medians(np.asarray(xyz), grid_sample(grid), med, spread, counts,
+                                  ROW_MIN_RANGE_M)
+    out: npt.NDArray[np.float64] = np.where(counts >= 2, np.degrees(med), np.nan)
     return out
 
 
@@ -160,8 +152,7 @@ def measure(scan: Scan, profiles: Iterable[SensorProfile] = ()) -> ScanStructure
     """The structure of ``scan`` (see the module docstring); ``profiles`` add grid shapes."""
     xyz = scan.xyz
     n = len(scan)
-    finite = _has_return(xyz)
-    returns = int(np.count_nonzero(finite))
+    returns = _checks.count_returns(xyz)
     if returns == 0:
         return ScanStructure(n, 0)
     if scan.grid is not None:
@@ -171,37 +162,19 @@ def measure(scan: Scan, profiles: Iterable[SensorProfile] = ()) -> ScanStructure
                              row_elevations=row_elevations(xyz, scan.grid))
     for grid in candidate_grids(n, profiles):
         if grid_is_plausible(xyz, grid):
-            return ScanStructure(n, returns, grid=grid, row_elevations=row_elevations(xyz, grid))
+            return ScanStructure(n, returns, grid=grid, grid_checked=True,
+                                 row_elevations=row_elevations(xyz, grid))
     ring = scan.extra.get("ring")
     if ring is not None:
         rings = ring_elevations(ring, xyz)
         if rings is not None:
             return ScanStructure(n, returns, ring_elevations=rings)
     rng = _ranges(xyz)  # only a plain cloud needs every range (~4 ms per 131k points)
-    far = np.flatnonzero(finite & (rng > CLOUD_MIN_RANGE_M) & np.isfinite(xyz[:, 2]))
+    far = np.flatnonzero(np.isfinite(rng) & (rng > CLOUD_MIN_RANGE_M) & np.isfinite(xyz[:, 2]))
     if far.size > CLOUD_MAX_SAMPLES:
         far = far[:: far.size // CLOUD_MAX_SAMPLES + 1]
     el = np.degrees(np.arcsin(np.clip(xyz[far, 2].astype(np.float64) / rng[far], -1.0, 1.0)))
     return ScanStructure(n, returns, cloud_elevations=el)
-
-
-@dataclass(frozen=True)
-class IntensityEvidence:
-    """Summary of a scan's intensity values (finite, non-negative ones)."""
-
-    count: int
-    peak: float
-    integral: bool
-
-
-def intensity_evidence(intensity: npt.NDArray[np.float32]) -> IntensityEvidence:
-    """Peak and integrality of the finite intensity values (4096 evenly spaced samples for
-    the integrality test)."""
-    v = intensity[np.isfinite(intensity)]
-    if v.size == 0:
-        return IntensityEvidence(0, 0.0, True)
-    sample = v[:: max(1, v.size // 4096)]
-    return IntensityEvidence(int(v.size), float(v.max()), bool(np.all(sample == np.round(sample))))
 
 
 def units_compatible(profile: SensorProfile, intensity: npt.NDArray[np.float32],
@@ -219,7 +192,7 @@ def units_compatible(profile: SensorProfile, intensity: npt.NDArray[np.float32],
     ev = evidence or intensity_evidence(intensity)
     if ev.count == 0:
         return True, "no finite intensity"
-    scale = profile.detect_intensity_scale(intensity)
+    scale = profile.detect_intensity_scale(intensity, ev)
     peak = ev.peak * scale
     integral = ev.integral or scale != 1.0
     limit = profile.max_raw_intensity

@@ -8,7 +8,7 @@ import numpy.typing as npt
 import pytest
 
 from app.pipeline.geometry import grid_is_plausible
-from app.pipeline.geometry.estimate import _grid_sample
+from app.pipeline.geometry.estimate import grid_sample
 from app.pipeline.geometry.stagger import _row_medians
 from app.pipeline.kernels.checks import row_elevation_medians
 from app.scan import Grid
@@ -34,7 +34,7 @@ def served_row_stats(xyz: F32, grid: Grid) -> tuple[np.ndarray, np.ndarray, np.n
     med = np.empty(grid.rows)
     spread = np.empty(grid.rows)
     counts = np.empty(grid.rows, dtype=np.int64)
-    row_elevation_medians(xyz, _grid_sample(grid), med, spread, counts)
+    row_elevation_medians(xyz, grid_sample(grid), med, spread, counts)
     return med, spread, counts
 
 
@@ -76,3 +76,74 @@ def test_plausibility_decisions_are_unchanged() -> None:
     assert not grid_is_plausible(empty_rows, good)
     m, s, c = served_row_stats(empty_rows, good)
     assert (c == 0).all() and np.isnan(m).all() and np.isnan(s).all()
+
+
+def full_check(xyz: F32, grid: Grid) -> bool:
+    """grid_is_plausible's rule on every row (no early stop), as the service had it."""
+    med, spread, counts = served_row_stats(xyz, grid)
+    rows = np.flatnonzero(counts >= 4)
+    if rows.size < max(3, grid.rows // 4):
+        return False
+    m = med[rows]
+    step = np.diff(m) / np.diff(rows)
+    if not np.all(step < 0):
+        return False
+    gap = np.minimum(np.r_[np.inf, -step], np.r_[-step, np.inf])
+    ratio = spread[rows] / gap
+    return bool(np.median(ratio) < 0.25 and np.percentile(ratio, 90) < 0.5)
+
+
+@pytest.mark.parametrize("order", ["column-major", "beam-major"])
+@pytest.mark.parametrize("rows,cols", [(64, 2048), (128, 1024), (32, 4096), (16, 8192)])
+def test_stopping_at_the_first_rising_row_keeps_every_decision(
+    order: str, rows: int, cols: int
+) -> None:
+    g = np.random.default_rng(7)
+    for name, xyz in scans():
+        assert len(xyz) == rows * cols
+        grid = Grid(rows, cols, order)  # type: ignore[arg-type]
+        variants = {"as is": xyz, "reversed": xyz[::-1].copy(),
+                    "rows swapped": grid.to_flat(grid.to_image(xyz)[::-1]),
+                    "shuffled": xyz[g.permutation(len(xyz))]}
+        for what, x in variants.items():
+            assert grid_is_plausible(x, grid) == full_check(x, grid), (name, what)
+
+
+def test_stopping_reports_the_rows_measured() -> None:
+    xyz = simulate(default_scene(), seed=3).scan.xyz
+    grid = Grid(64, 2048, "column-major")
+    med, spread = np.empty(64), np.empty(64)
+    counts = np.empty(64, dtype=np.int64)
+    idx = grid_sample(grid)
+    assert row_elevation_medians(xyz, idx, med, spread, counts, 0.0, 4) == 64
+    upside_down = np.ascontiguousarray(idx[::-1])
+    assert row_elevation_medians(xyz, upside_down, med, spread, counts, 0.0, 4) == 2
+
+
+def test_row_elevations_equal_the_numpy_form() -> None:
+    """structure.row_elevations (compiled) against the numpy form it replaced."""
+    from app.sensors.structure import ROW_MIN_RANGE_M, row_elevations
+
+    def numpy_form(xyz: F32, grid: Grid) -> np.ndarray:
+        stride = max(1, grid.cols // 128)
+        img = grid.to_image(np.asarray(xyz))[:, ::stride].astype(np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):
+            r = np.sqrt(np.sum(img * img, axis=2))
+            el = np.degrees(np.arcsin(np.clip(img[..., 2] / np.where(r > 0, r, np.nan), -1, 1)))
+        el[~(np.isfinite(r) & (r > ROW_MIN_RANGE_M))] = np.nan
+        out = np.full(grid.rows, np.nan)
+        have = np.isfinite(el).sum(axis=1) >= 2
+        out[have] = np.nanmedian(el[have], axis=1)
+        return out
+
+    g = np.random.default_rng(3)
+    for name, xyz in scans():
+        x = xyz.copy()
+        x[g.choice(len(x), 2000)] = np.nan
+        x[: len(x) // 3] *= 0.01  # a third of the points within 2 m: left out
+        for grid in (Grid(64, 2048, "column-major"), Grid(128, 1024, "beam-major")):
+            np.testing.assert_allclose(row_elevations(x, grid), numpy_form(x, grid),
+                                       rtol=1e-12, atol=1e-12, equal_nan=True, err_msg=name)
+        dark = np.zeros_like(x)
+        dark[0] = (10, 0, 1)  # one return: no row has two
+        assert np.isnan(row_elevations(dark, Grid(64, 2048, "column-major"))).all()

@@ -95,3 +95,28 @@ def test_scans_without_returns_are_never_refused(svc: LidarSegService) -> None:
     zero = Scan(np.zeros((4096, 3), np.float32), np.zeros(4096, np.float32))
     result, _ = svc.segment(zero, sensor=None, intensity_scale=None)
     assert not result.labels.any()
+
+
+@pytest.mark.parametrize("path", [RELLIS_OS1_SCAN, OS1_64_1024, RELLIS_VLP_SCAN, KITTI])
+@pytest.mark.parametrize("sensor", [None, "auto-named"])
+def test_the_routings_findings_label_as_a_fresh_segmenter_does(
+    svc: LidarSegService, path: Path, sensor: str | None
+) -> None:
+    """The service hands the segmenter the grid the routing checked and the intensity scale it
+    detected (neither is computed twice); the labels and scale equal a segmenter's that found
+    both again itself."""
+    scan = _scan(path)
+    result, decision = svc.segment(scan, sensor=None, intensity_scale=None)
+    if sensor is not None:
+        result, decision = svc.segment(scan, sensor=decision.profile, intensity_scale=None)
+    assert decision.intensity_scale is not None
+    seg = svc.registry.get(decision.profile)
+    fresh = seg.segment(scan.with_grid(decision.grid), intensity_scale=None)
+    np.testing.assert_array_equal(result.labels, fresh.labels)
+    assert result.features.intensity_scale == fresh.features.intensity_scale
+    assert decision.grid_checked == (decision.grid is not None)
+    # A scan with an impossible intensity is detected again on the masked values.
+    bad = Scan(scan.xyz, scan.intensity.copy(), None, {})
+    bad.intensity[5] = -1.0
+    masked, _ = svc.segment(bad, sensor=decision.profile, intensity_scale=None)
+    assert masked.features.intensity_scale == fresh.features.intensity_scale

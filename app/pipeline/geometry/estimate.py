@@ -75,11 +75,14 @@ def estimate_normals(
 #: A row's elevation spread (median absolute deviation) must stay below this fraction of
 #: the gap to the neighbouring beams (median over rows; the 90th percentile below twice it).
 _SPREAD_FRACTION = 0.25
+#: Rows with fewer sampled returns than this are left out of the check.
+_MIN_ROW_SAMPLES = 4
 
 
 @functools.lru_cache(maxsize=16)
-def _grid_sample(grid: Grid) -> Index:
-    """(rows, S) flat point indices of every (cols // 128)-th column of ``grid``."""
+def grid_sample(grid: Grid) -> Index:
+    """(rows, S) flat point indices of every (cols // 128)-th column of ``grid`` (read-only,
+    cached per grid)."""
     stride = max(1, grid.cols // (2 * _SAMPLE_COLS))
     flat = np.arange(grid.size, dtype=np.intp)
     out = np.ascontiguousarray(grid.to_image(flat)[:, ::stride])
@@ -110,9 +113,14 @@ def grid_is_plausible(xyz: F32, grid: Grid) -> bool:
     spread = np.empty(grid.rows, dtype=np.float64)
     counts = np.empty(grid.rows, dtype=np.int64)
     # One compiled pass: elevations of the sampled returns, row medians and deviations
-    # (0.43 ms against 0.83 ms of small numpy passes and sorts).
-    _checks.row_elevation_medians(xyz, _grid_sample(grid), med, spread, counts)
-    rows = np.flatnonzero(counts >= 4)
+    # (0.43 ms against 0.83 ms of small numpy passes and sorts). It stops at the first row
+    # (of those with >= 4 returns) whose median does not decrease, which fails the check
+    # below anyway: a wrong order is rejected after a few rows, not all of them.
+    measured = _checks.row_elevation_medians(xyz, grid_sample(grid), med, spread, counts,
+                                             0.0, _MIN_ROW_SAMPLES)
+    if measured < grid.rows:
+        return False
+    rows = np.flatnonzero(counts >= _MIN_ROW_SAMPLES)
     if rows.size < max(3, grid.rows // 4):
         return False
     m = med[rows]
