@@ -104,7 +104,8 @@ class Scan:
         return Scan(self.xyz, self.intensity, grid, self.extra, checked and grid is not None)
 
 
-def mask_impossible_intensity(scan: Scan, limit: float) -> Scan:
+def mask_impossible_intensity(scan: Scan, limit: float,
+                              evidence: IntensityEvidence | None = None) -> Scan:
     """``scan`` with every intensity no sensor can report set to NaN (no copy when there is none).
 
     Impossible values (negative, above ``limit``, NaN, inf) are data, not errors (SPEC): such
@@ -116,10 +117,14 @@ def mask_impossible_intensity(scan: Scan, limit: float) -> Scan:
     Args:
         scan: intensity (N,) float32 in the file's units.
         limit: the largest value a sensor can report in those units (> 0).
+        evidence: the scan intensity's (:func:`intensity_evidence`), when the caller has it:
+            a scan it shows to be all possible is returned without another pass.
     Returns:
         The same scan, or a new one sharing ``xyz``/``grid``/``extra`` whose (N,) float32
         intensity is NaN at the impossible values.
     """
+    if evidence is not None and evidence.all_within(len(scan), limit):
+        return scan
     intensity = scan.intensity
     with np.errstate(invalid="ignore"):
         possible = (intensity >= 0) & (intensity <= np.float32(limit))
@@ -152,6 +157,11 @@ class IntensityEvidence:
     low: float = 0.0
     nonzero_sample: npt.NDArray[np.float64] = field(
         default_factory=lambda: np.zeros(0, dtype=np.float64))
+
+    def all_within(self, n: int, limit: float) -> bool:
+        """Are all ``n`` values of these finite and within 0..``limit`` (float32)?"""
+        return self.count == n and n > 0 and self.low >= 0 and \
+            self.peak <= float(np.float32(limit))
 
 
 def intensity_evidence(intensity: npt.NDArray[np.float32]) -> IntensityEvidence:

@@ -39,7 +39,7 @@ from app.pipeline.segmenter import (
 )
 from app.profiles import EgoBox, SensorProfile
 from app.registry import ProfileRegistry
-from app.scan import Scan, mask_impossible_intensity
+from app.scan import Scan, intensity_evidence, mask_impossible_intensity
 from app.store import ModelStore, parse_version
 
 Labels = np.ndarray
@@ -100,26 +100,32 @@ class LidarSegService:
             raise PayloadTooLarge(
                 f"the scan has {len(scan)} points; the limit is {self.settings.max_points}"
             )
+        # One pass over the intensity values serves the masks, the routing and the scale
+        # detection while no value is impossible (the usual scan).
+        raw = intensity_evidence(scan.intensity)
         if sensor is None:
             serving = self.registry.serving()
             profiles = {n: s.profile for n, s in serving.items()}
             # Impossible for every profile: must not sway the routing evidence either.
             widest = max((intensity_limit(p, intensity_scale) for p in profiles.values()),
                          default=np.inf)
-            routed = mask_impossible_intensity(scan, widest)
-            decision = route(routed, profiles, intensity_scale=intensity_scale)
+            routed = mask_impossible_intensity(scan, widest, raw)
+            decision = route(routed, profiles, intensity_scale=intensity_scale,
+                             evidence=raw if routed is scan else None)
             seg = self.registry.get(decision.profile)
         else:
             seg = self.registry.get(sensor)
             # A scan that contradicts the named profile's beam layout or units is refused.
             routed = mask_impossible_intensity(
-                scan, intensity_limit(seg.profile, intensity_scale))
+                scan, intensity_limit(seg.profile, intensity_scale), raw)
             decision = check_explicit(routed, sensor, seg.profile,
-                                      intensity_scale=intensity_scale)
+                                      intensity_scale=intensity_scale,
+                                      evidence=raw if routed is scan else None)
         if decision.grid is not None and scan.grid is None:
             # e.g. an ouster-sdk (beam-major) frame
             scan = scan.with_grid(decision.grid, checked=decision.grid_checked)
-        scan = mask_impossible_intensity(scan, intensity_limit(seg.profile, intensity_scale))
+        scan = mask_impossible_intensity(scan, intensity_limit(seg.profile, intensity_scale),
+                                         raw)
         scale = intensity_scale
         if scale is None and scan.intensity is routed.intensity:
             scale = decision.intensity_scale  # detected from these very values

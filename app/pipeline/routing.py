@@ -153,9 +153,11 @@ def _reason(structure: ScanStructure, chosen: Assessment, others: list[str]) -> 
 
 
 def route(
-    scan: Scan, profiles: Mapping[str, SensorProfile], *, intensity_scale: float | None = None
+    scan: Scan, profiles: Mapping[str, SensorProfile], *, intensity_scale: float | None = None,
+    evidence: IntensityEvidence | None = None,
 ) -> RoutingDecision:
-    """Choose one of ``profiles`` (by name) for ``scan``.
+    """Choose one of ``profiles`` (by name) for ``scan`` (``evidence``: its intensity's, when
+    the caller has it).
 
     Raises:
         InvalidParameter: no profile is loaded.
@@ -164,7 +166,7 @@ def route(
     if not profiles:
         raise InvalidParameter("no sensor profile is loaded; name one with ?sensor=")
     structure = measure(scan, profiles.values())
-    evidence = intensity_evidence(scan.intensity)
+    evidence = evidence or intensity_evidence(scan.intensity)
     if structure.returns == 0 or evidence.count == 0:
         why = "no returns" if structure.returns == 0 else "no finite intensity"
         return _no_returns_decision(profiles, structure, why)
@@ -190,9 +192,11 @@ def route(
 
 
 def check_explicit(
-    scan: Scan, name: str, profile: SensorProfile, *, intensity_scale: float | None = None
+    scan: Scan, name: str, profile: SensorProfile, *, intensity_scale: float | None = None,
+    evidence: IntensityEvidence | None = None,
 ) -> RoutingDecision:
-    """The decision for ``sensor=name``; NoMatchingProfile (an InvalidParameter, 422) when the
+    """The decision for ``sensor=name`` (``evidence`` as in :func:`route`); NoMatchingProfile
+    (an InvalidParameter, 422) when the
     scan contradicts it: its message says what was seen and expected, its one candidate (the
     named profile) carries every mismatch with the numbers.
 
@@ -202,7 +206,7 @@ def check_explicit(
     return, are never refused.
     """
     structure = measure(scan, [profile])
-    evidence = intensity_evidence(scan.intensity)
+    evidence = evidence or intensity_evidence(scan.intensity)
     if structure.returns == 0 or evidence.count == 0:
         return _decision(name, "explicit", structure)
     a = assess(name, profile, structure, scan, evidence, check_units=intensity_scale is None)
