@@ -13,7 +13,11 @@
    connection errors, Retry-After on every 503, /healthz latency, the peak resident memory of
    the worker and of its pipeline processes (VmHWM each; their sum counts shared pages more
    than once, so the proportional set size at the end is reported too).
-2. **Pathological scans**, one at a time with the /healthz probe running: 80,000 identical
+2. **Transport floor** (information, no target): the same clients for 3 s against a server
+   that answers every request with a 503 from its head and does nothing else. Its 503
+   latencies are the clients' own cost of getting a refusal (each writes its whole 2 MiB body
+   before it reads any answer, as httpx does), the floor under the real server's.
+3. **Pathological scans**, one at a time with the /healthz probe running: 80,000 identical
    points; an ascii PLY of 1,999,999 lines ``1 2 3 4``; 2M random points. Recorded: status,
    time to answer, /healthz latency during it.
 
@@ -25,6 +29,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import itertools
 import json
 import multiprocessing
 import os
@@ -35,7 +40,7 @@ import tempfile
 import time
 from collections.abc import Coroutine
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import httpx
 import numpy as np
@@ -43,6 +48,7 @@ import psutil
 
 from bench.results_doc import lookup
 
+T = TypeVar("T")
 REPO = Path(__file__).resolve().parents[1]
 OS1 = "rellis3d/os1/000001.bin"
 OCTET = "application/octet-stream"
@@ -105,6 +111,65 @@ def _probe(url: str, stop: Any, out: Any) -> None:
             failures += not ok
             time.sleep(0.01)
     out.send((ms, failures))
+
+
+_FLOOR_503 = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\n"
+              b"content-length: 2\r\nretry-after: %d\r\n\r\n{}")
+
+
+def _floor_server(out: Any) -> None:
+    """The transport floor's server process: answers every request at once with a 503 from its
+    head, ``Retry-After`` 1, 2, 3, 1, ... (the spread of the admission's draws from [1, 3]),
+    then reads and drops the body on the kept-alive connection (what uvicorn does after the
+    gate's refusal), and does nothing else. Sends its port through ``out``."""
+    answers = itertools.count()
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                head = await reader.readuntil(b"\r\n\r\n")
+                length = 0
+                for line in head.split(b"\r\n"):
+                    if line.lower().startswith(b"content-length:"):
+                        length = int(line.split(b":", 1)[1])
+                writer.write(_FLOOR_503 % (1 + next(answers) % 3))
+                while length > 0:
+                    chunk = await reader.read(min(length, 1 << 18))
+                    if not chunk:
+                        return
+                    length -= len(chunk)
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        finally:
+            writer.close()
+
+    async def serve() -> None:
+        server = await asyncio.start_server(handle, "127.0.0.1", 0, backlog=1024)
+        out.send(server.sockets[0].getsockname()[1])
+        await asyncio.Event().wait()
+
+    run_clients(serve())
+
+
+def transport_floor(body: bytes, clients: int, duration_s: float = 3.0) -> dict[str, Any]:
+    """The same clients against :func:`_floor_server`: how long a 503 takes to reach them when
+    the server spends nothing on it (the uploads of 2 MiB bodies they make before reading any
+    answer, on this machine). A lower bound for the real server's 503s, not a target."""
+    ctx = multiprocessing.get_context("spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_floor_server, args=(send,), daemon=True)
+    proc.start()
+    try:
+        if not recv.poll(60):
+            raise RuntimeError("the transport floor's server did not start")
+        url = f"http://127.0.0.1:{recv.recv()}"
+        res = run_clients(_clients(url, body, clients, duration_s))
+    finally:
+        proc.kill()
+        proc.join(10)
+    return {"duration_s": duration_s, "rejected": res["rejected"], "errors": res["errors"],
+            "rejected_latency_ms": res["rejected_latency_ms"],
+            "after_first_second": res["after_first_second"]["rejected_latency_ms"]}
 
 
 class HealthProbe:
@@ -235,7 +300,7 @@ async def _clients(url: str, body: bytes, clients: int, duration_s: float,
             "ok_per_s": round(len(ok_ms) / duration_s, 1)}
 
 
-def run_clients(main: Coroutine[Any, Any, dict[str, Any]]) -> dict[str, Any]:
+def run_clients(main: Coroutine[Any, Any, T]) -> T:
     """Runs the clients on uvloop when it is installed (the server's own loop), else on
     asyncio's: 64 clients pushing 2 MiB bodies through one Python loop should measure the
     server, not their own loop."""
@@ -338,6 +403,13 @@ def run(data: Path, store: Path, work: Path, *, clients: int = 64,
                   f"{hammer['ok_latency_ms'].get('p99')} ms), {hammer['rejected']} 503s, "
                   f"{hammer['errors']} errors; /healthz p99 {hammer['healthz_ms'].get('p99')}",
                   flush=True)
+
+        # What the same 64 clients' 503s cost with a server that does nothing but refuse them.
+        floor = doc["transport_floor"] = transport_floor(body, clients)
+        print(f"transport floor ({clients} clients, a server that only refuses): 503s p50 "
+              f"{floor['rejected_latency_ms'].get('p50')} max "
+              f"{floor['rejected_latency_ms'].get('max')} ms; after the first second max "
+              f"{floor['after_first_second'].get('max')} ms", flush=True)
 
         doc["pathological"] = {}
         for name, (payload, media_type) in _pathological_bodies().items():
