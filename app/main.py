@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import sys
@@ -48,7 +49,31 @@ def _start(service: LidarSegService) -> None:
     _show_serving(service)
 
 
-async def _reload_loop(service: LidarSegService, interval_s: float) -> None:
+def freeze_heap() -> None:
+    """Collect, then move every surviving object out of the garbage collector's reach.
+
+    The startup heap (FastAPI, pydantic, numpy, the loaded profiles: ~160,000 objects) only
+    ever grows, yet each full collection traverses all of it. Requests leave a little cyclic
+    garbage behind, so without this a full collection ran on the event loop every ~300
+    OS1-64 requests and took ~130 ms (measured: 0.45 ms of worker CPU per request, and a
+    130 ms stall for whichever requests were in flight). Frozen objects are still freed by
+    reference counting; only cycles among them would never be collected, hence the
+    ``collect`` first and :func:`refreeze_heap` after a reload.
+    """
+    gc.collect()
+    gc.freeze()
+
+
+def refreeze_heap() -> None:
+    """:func:`freeze_heap` again after the serving profiles changed: a replaced profile's
+    objects were frozen, and any cycles among them are only collected once unfrozen. One full
+    collection (~130 ms of the event loop) per version change, where unfrozen one ran every
+    few hundred requests."""
+    gc.unfreeze()
+    freeze_heap()
+
+
+async def _reload_loop(service: LidarSegService, interval_s: float, freeze: bool) -> None:
     """Follow the store's ACTIVE files forever (cancelled at shutdown)."""
     while True:
         await asyncio.sleep(interval_s)
@@ -59,12 +84,20 @@ async def _reload_loop(service: LidarSegService, interval_s: float) -> None:
             continue
         if changed:
             _show_serving(service)
+            if freeze:
+                refreeze_heap()
 
 
 def create_app(
-    settings: Settings | None = None, service: LidarSegService | None = None
+    settings: Settings | None = None, service: LidarSegService | None = None,
+    *, freeze: bool = False,
 ) -> FastAPI:
-    """The FastAPI application over ``settings`` (or a ready-made ``service``, e.g. in tests)."""
+    """The FastAPI application over ``settings`` (or a ready-made ``service``, e.g. in tests).
+
+    ``freeze``: once started (and after each reload that changes the serving profiles),
+    exempt the heap from garbage collection (:func:`freeze_heap`); for a server process, not
+    for a test process that starts many applications.
+    """
     if settings is None:
         settings = service.settings if service is not None else Settings()
     cfg = settings
@@ -86,7 +119,9 @@ def create_app(
         await asyncio.gather(run_in_threadpool(_start, svc), pipeline.start())
         app.state.admission, app.state.pipeline = admission, pipeline
         app.state.service = svc
-        task = asyncio.create_task(_reload_loop(svc, cfg.reload_interval_s))
+        if freeze:
+            freeze_heap()
+        task = asyncio.create_task(_reload_loop(svc, cfg.reload_interval_s, freeze))
         try:
             yield
         finally:
@@ -180,4 +215,4 @@ def app_factory() -> FastAPI:
     tune_allocator()
     settings = Settings()
     configure_logging(settings.log_level)
-    return create_app(settings)
+    return create_app(settings, freeze=True)

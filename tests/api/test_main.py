@@ -2,19 +2,31 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import time
+import weakref
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 
-from app.main import JsonLogFormatter, app_factory, create_app
+from app.main import JsonLogFormatter, app_factory, create_app, freeze_heap, refreeze_heap
 from app.service import LidarSegService
 from app.store import ModelStore
 from tests.api.helpers import OUSTER, kitti_bytes, make_settings
 from tests.simulator import SimulatedScan
+
+
+@pytest.fixture
+def unfreezes() -> Iterator[None]:
+    """Gives the test process's heap back to the garbage collector after a frozen app."""
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def version_served(c: TestClient, sim: SimulatedScan) -> str:
@@ -24,10 +36,13 @@ def version_served(c: TestClient, sim: SimulatedScan) -> str:
     return resp.headers["X-Profile-Version"]
 
 
-def test_a_version_activated_elsewhere_is_picked_up(store_dir: Path, sim: SimulatedScan) -> None:
-    """Another worker (here: the store directly) activates v2; this app follows on its own."""
+@pytest.mark.parametrize("freeze", [False, True])
+def test_a_version_activated_elsewhere_is_picked_up(store_dir: Path, sim: SimulatedScan,
+                                                    freeze: bool, unfreezes: None) -> None:
+    """Another worker (here: the store directly) activates v2; this app follows on its own
+    (also when it freezes its heap: it refreezes after the swap)."""
     settings = make_settings(store_dir, reload_interval_s=0.1)
-    with TestClient(create_app(settings)) as c:
+    with TestClient(create_app(settings, freeze=freeze)) as c:
         assert version_served(c, sim) == "1"
         store = ModelStore(store_dir)
         files = store.verify(OUSTER, 1)
@@ -54,8 +69,35 @@ def test_an_injected_service_is_used_and_started(store_dir: Path) -> None:
     assert app.state.service is None
 
 
-def test_app_factory_reads_the_environment(store_dir: Path,
-                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_server_app_freezes_its_heap_once_started(store_dir: Path, unfreezes: None) -> None:
+    gc.unfreeze()
+    with TestClient(create_app(make_settings(store_dir), freeze=True)) as c:
+        assert gc.get_freeze_count() > 0
+        assert c.get("/readyz").status_code == 200
+    gc.unfreeze()
+    with TestClient(create_app(make_settings(store_dir))) as c:  # tests, embedding: not frozen
+        assert gc.get_freeze_count() == 0
+
+
+class _Node:
+    other: _Node | None = None
+
+
+def test_refreezing_collects_the_cycles_that_were_frozen(unfreezes: None) -> None:
+    """A replaced profile's objects were frozen with the rest: the next freeze frees them."""
+    node = _Node()
+    node.other = node  # a cycle: only the collector frees it
+    gone = weakref.ref(node)
+    freeze_heap()
+    del node
+    gc.collect()
+    assert gone() is not None  # frozen: out of the collector's reach
+    refreeze_heap()
+    assert gone() is None
+
+
+def test_app_factory_reads_the_environment(store_dir: Path, monkeypatch: pytest.MonkeyPatch,
+                                           unfreezes: None) -> None:
     monkeypatch.setenv("LIDARSEG_STORE", str(store_dir))
     monkeypatch.setenv("LIDARSEG_MAX_BODY_BYTES", "12345")
     app = app_factory()
