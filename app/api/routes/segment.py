@@ -169,7 +169,9 @@ async def segment(
         REJECTED.labels("expected_wait").inc()
         raise
     try:
-        body = await asyncio.wait_for(read_body(request), service.settings.body_timeout_s)
+        # asyncio.timeout, not wait_for: wait_for reads the body in a task of its own.
+        async with asyncio.timeout(service.settings.body_timeout_s):
+            body = await read_body(request)
     except TimeoutError:
         admission.cancel(ticket)
         raise RequestTimeout(
