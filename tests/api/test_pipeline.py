@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import pickle
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -194,3 +198,26 @@ def test_default_slots_are_at_least_two_per_worker_and_at_most_the_cores(
     settings = make_settings(store_dir, server_workers=workers)
     assert pipeline_module.default_slots(settings) == slots
     assert pipeline_module.default_slots(make_settings(store_dir, pipeline_slots=3)) == 3
+
+
+def _proc_stat_cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat", "rb") as fh:
+        fields = fh.read().rsplit(b")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_a_processs_cpu_time_is_what_proc_counts_and_oserror_once_it_is_gone() -> None:
+    """The CPU budget's clock (``process_cpu_s``) against ``/proc/<pid>/stat``."""
+    spin = "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.3: pass\n" \
+           "time.sleep(30)"
+    child = subprocess.Popen([sys.executable, "-c", spin])
+    try:
+        time.sleep(1.0)  # interpreter start-up, then 0.3 s of CPU, then asleep
+        used = pipeline_module.process_cpu_s(child.pid)
+        assert used >= 0.3
+        assert abs(used - _proc_stat_cpu_s(child.pid)) < 0.05  # /proc counts 10 ms ticks
+    finally:
+        child.kill()
+        child.wait()
+    with pytest.raises(OSError):
+        pipeline_module.process_cpu_s(child.pid)
