@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 import io
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -321,3 +323,29 @@ def test_too_many_points_is_413(store_dir: Path, sim: SimulatedScan) -> None:
 def test_segment_before_startup_is_503(settings: Settings, sim: SimulatedScan) -> None:
     c = TestClient(create_app(settings))  # lifespan not run: nothing loaded
     assert_error(post(c, kitti_bytes(sim.scan), sensor=OUSTER), 503)
+
+
+def test_a_body_that_stops_arriving_is_408_and_frees_its_place(store_dir: Path,
+                                                               sim: SimulatedScan) -> None:
+    app = create_app(make_settings(store_dir, body_timeout_s=0.3))
+    body = kitti_bytes(sim.scan)
+
+    async def stalled() -> AsyncIterator[bytes]:
+        yield body[:4096]
+        await asyncio.sleep(30)
+
+    async def run() -> tuple[Response, Response]:
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://test") as c:
+                headers = {"Content-Type": "application/octet-stream"}
+                slow = await c.post("/segment", params={"sensor": OUSTER}, content=stalled(),
+                                    headers=headers)
+                assert app.state.admission.pending == 0  # its ticket was given up
+                whole = await c.post("/segment", params={"sensor": OUSTER}, content=body,
+                                     headers=headers)
+                return slow, whole
+
+    slow, whole = asyncio.run(run())
+    assert_error(slow, 408, contains="LIDARSEG_BODY_TIMEOUT_S")
+    assert whole.status_code == 200
