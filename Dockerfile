@@ -18,12 +18,14 @@ WORKDIR /src
 # so setup.py compiles nothing yet), so editing app/ rebuilds only the last layer instead of
 # downloading open3d and onnxruntime again.
 COPY pyproject.toml setup.py README.md ./
+# The fit extra too: the admin endpoints (/calibrate/modes|fused|q) refit models in this image
+# (the lidarseg-admin Deployment), and the fused fit needs scikit-learn, skl2onnx and onnx.
 RUN mkdir app && touch app/__init__.py \
- && pip install . \
+ && pip install '.[fit]' \
  && pip uninstall -y lidarseg \
  && rm -rf app build ./*.egg-info
 COPY app/ app/
-# Not editable, no test or fit extras: serving needs none of them.
+# Not editable, no test extra.
 RUN pip install --no-deps . && pip check
 
 # ---------------------------------------------------------------- runtime

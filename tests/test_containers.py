@@ -328,7 +328,9 @@ def test_dockerfile_installs_the_package_not_editable(dockerfile: list[Instructi
     assert any(re.search(r"pip install (--no-deps )?\.(\s|$)", a) for a in installs), installs
     for a in installs:
         assert not re.search(r"pip install[^&]*\s(-e|--editable)\s", a), a
-        assert "[test]" not in a and "[fit]" not in a, a
+        assert "[test]" not in a, a
+    # The admin endpoints refit models in the image: the fit extra's libraries must be there.
+    assert any("'.[fit]'" in a or '".[fit]"' in a for a in installs), installs
     copies = " ".join(i.args for i in dockerfile if i.keyword == "COPY")
     for src in ("pyproject.toml", "setup.py", "README.md", "app/"):
         assert src in copies, src
