@@ -25,7 +25,7 @@ from app.api.jobs import (
     RequestBody,
     SegmentJob,
 )
-from app.api.metrics import POINTS, QUEUE_SECONDS, REJECTED, observe_stages, request_state
+from app.api.metrics import QUEUE_SECONDS, REJECTED, observe_stages, points_of, request_state
 from app.api.pipeline import Pipeline
 from app.api.schemas import SCAN_REQUEST_BODY, SegmentJSON, error_responses
 from app.errors import NotReady, Overloaded, RequestTimeout
@@ -206,7 +206,7 @@ async def segment(
     n = out.points
     state["profile"] = out.profile
     state["points"] = n
-    POINTS.labels(out.profile).inc(n)
+    points_of(out.profile).inc(n)
     timing = {"queue": ticket.waited_s * 1e3, **out.timing_ms}
     observe_stages(out.timing_ms)
     headers = {
