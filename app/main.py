@@ -36,8 +36,12 @@ from app.service import LidarSegService
 log = logging.getLogger("lidarseg.main")
 
 
+def _serving_versions(service: LidarSegService) -> dict[str, int | None]:
+    return {name: seg.version for name, seg in service.registry.serving().items()}
+
+
 def _show_serving(service: LidarSegService) -> None:
-    show_profiles({name: seg.version for name, seg in service.registry.serving().items()})
+    show_profiles(_serving_versions(service))
 
 
 def _start(service: LidarSegService) -> None:
@@ -65,16 +69,20 @@ def freeze_heap() -> None:
 
 
 def refreeze_heap() -> None:
-    """:func:`freeze_heap` again after the serving profiles changed: a replaced profile's
-    objects were frozen, and any cycles among them are only collected once unfrozen. One full
-    collection (~130 ms of the event loop) per version change, where unfrozen one ran every
-    few hundred requests."""
+    """:func:`freeze_heap` again after the serving versions changed, so that the new version's
+    objects are out of the collector's reach too, and any cycles among a replaced version's
+    frozen objects are collected (measured: there are none; a replaced version is freed by
+    reference counting). One full collection (~130 ms of the event loop) per version change,
+    where unfrozen one ran every few hundred requests."""
     gc.unfreeze()
     freeze_heap()
 
 
 async def _reload_loop(service: LidarSegService, interval_s: float, freeze: bool) -> None:
-    """Follow the store's ACTIVE files forever (cancelled at shutdown)."""
+    """Follow the store's ACTIVE files forever (cancelled at shutdown); with ``freeze``,
+    refreeze the heap once the serving versions changed (here, or through an admin route of
+    this worker)."""
+    frozen = _serving_versions(service)
     while True:
         await asyncio.sleep(interval_s)
         try:
@@ -84,8 +92,9 @@ async def _reload_loop(service: LidarSegService, interval_s: float, freeze: bool
             continue
         if changed:
             _show_serving(service)
-            if freeze:
-                refreeze_heap()
+        if freeze and (serving := _serving_versions(service)) != frozen:
+            refreeze_heap()
+            frozen = serving
 
 
 def create_app(

@@ -13,10 +13,11 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
+import app.main as main_module
 from app.main import JsonLogFormatter, app_factory, create_app, freeze_heap, refreeze_heap
 from app.service import LidarSegService
 from app.store import ModelStore
-from tests.api.helpers import OUSTER, kitti_bytes, make_settings
+from tests.api.helpers import OUSTER, TOKEN, VELODYNE, kitti_bytes, make_settings
 from tests.simulator import SimulatedScan
 
 
@@ -77,6 +78,30 @@ def test_a_server_app_freezes_its_heap_once_started(store_dir: Path, unfreezes: 
     gc.unfreeze()
     with TestClient(create_app(make_settings(store_dir))) as c:  # tests, embedding: not frozen
         assert gc.get_freeze_count() == 0
+
+
+def test_an_activation_through_this_worker_refreezes_the_heap(
+    store_dir: Path, monkeypatch: pytest.MonkeyPatch, unfreezes: None
+) -> None:
+    refrozen: list[bool] = []
+    monkeypatch.setattr(main_module, "refreeze_heap", lambda: refrozen.append(True))
+    store = ModelStore(store_dir)
+    files = store.verify(VELODYNE, 1)
+    files.pop("checksums.json", None)
+    assert store.publish(VELODYNE, files) == 2
+    settings = make_settings(store_dir, reload_interval_s=0.05)
+    with TestClient(create_app(settings, freeze=True)) as c:
+        time.sleep(0.3)
+        assert not refrozen  # nothing changed
+        resp = c.post(f"/profiles/{VELODYNE}/activate", params={"version": 2},
+                      headers={"Authorization": f"Bearer {TOKEN}"})
+        assert resp.status_code == 200, resp.text
+        deadline = time.monotonic() + 5.0
+        while not refrozen:
+            assert time.monotonic() < deadline, "the heap was never refrozen"
+            time.sleep(0.05)
+        time.sleep(0.3)
+        assert len(refrozen) == 1
 
 
 class _Node:
