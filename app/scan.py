@@ -63,7 +63,7 @@ class Scan:
         grid: range-image organisation when known, else None (unorganised).
         extra: other per-point fields by name, each (N,) (e.g. ``ring``, ``time``).
         grid_checked: ``grid`` was found by the range-image check (the routing's), so the
-            segmenter need not check it again (~0.9 ms per OS1-64 scan).
+            segmenter need not check it again (0.6-0.9 ms per OS1-64 scan).
     """
 
     xyz: FloatArray
@@ -142,7 +142,7 @@ INTENSITY_SAMPLES = 4096
 class IntensityEvidence:
     """What a scan's intensity values say of their units, computed once per scan and shared
     by the routing's unit checks and every profile's scale detection (each pass over the
-    values costs ~0.3 ms per OS1-64 scan; it was made once per profile and again for the
+    values costs 0.3-0.6 ms per OS1-64 scan; it was made once per profile and again for the
     segmenter).
 
     Attributes:

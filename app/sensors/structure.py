@@ -108,7 +108,7 @@ def row_elevations(xyz: npt.NDArray[np.float32], grid: Grid) -> npt.NDArray[np.f
     row with fewer than 2.
 
     Measured on every ``cols // 128``-th column (staggered columns are fine: a row is one beam),
-    in the grid check's compiled pass (0.2 ms per OS1-64 scan against 1.5 ms of numpy: a
+    in the grid check's compiled pass (0.44 ms per OS1-64 scan against 1.2-1.4 ms of numpy: a
     median per row).
     """
     med = np.empty(grid.rows, dtype=np.float64)

@@ -5,7 +5,8 @@
   the point order a range image?) and the rows' elevations: 0.43 ms against 0.83 ms of small
   numpy passes and sorts per OS1-64 scan; the same statistics up to the last bit of an asin
   (tests compare them with the numpy form).
-* ``count_returns``: the points with a return, 0.1 ms against 0.5 ms of column-wise numpy.
+* ``count_returns``: the points with a return, 0.5 ms against 1.1 ms of column-wise numpy
+  passes per OS1-64 scan.
 """
 
 from libc.math cimport NAN, asin, fabs, isfinite, sqrt
