@@ -77,15 +77,17 @@ def estimate_normals(
 _SPREAD_FRACTION = 0.25
 #: Rows with fewer sampled returns than this are left out of the check.
 _MIN_ROW_SAMPLES = 4
+#: The first pass of the check looks at every this-many-th row.
+_COARSE_ROW_STEP = 8
 
 
-@functools.lru_cache(maxsize=16)
-def grid_sample(grid: Grid) -> Index:
-    """(rows, S) flat point indices of every (cols // 128)-th column of ``grid`` (read-only,
-    cached per grid)."""
+@functools.lru_cache(maxsize=32)
+def grid_sample(grid: Grid, row_step: int = 1) -> Index:
+    """(rows / row_step, S) flat point indices of every (cols // 128)-th column of every
+    ``row_step``-th row of ``grid`` (read-only, cached)."""
     stride = max(1, grid.cols // (2 * _SAMPLE_COLS))
     flat = np.arange(grid.size, dtype=np.intp)
-    out = np.ascontiguousarray(grid.to_image(flat)[:, ::stride])
+    out = np.ascontiguousarray(grid.to_image(flat)[::row_step, ::stride])
     out.setflags(write=False)
     return out
 
@@ -112,10 +114,17 @@ def grid_is_plausible(xyz: F32, grid: Grid) -> bool:
     med = np.empty(grid.rows, dtype=np.float64)
     spread = np.empty(grid.rows, dtype=np.float64)
     counts = np.empty(grid.rows, dtype=np.int64)
-    # One compiled pass: elevations of the sampled returns, row medians and deviations
-    # (0.43 ms against 0.83 ms of small numpy passes and sorts). It stops at the first row
-    # (of those with >= 4 returns) whose median does not decrease, which fails the check
-    # below anyway: a wrong order is rejected after a few rows, not all of them.
+    # Compiled passes: elevations of the sampled returns, row medians and deviations (0.43 ms
+    # against 0.83 ms of small numpy passes and sorts). Each stops at the first row (of those
+    # with >= 4 returns) whose median does not decrease, which fails the check below anyway.
+    # Every 8th row first: medians that rise there rise in the whole sequence too, so a wrong
+    # order whose first rows look right (64x2048 column-major read as 128x1024: 64 of them)
+    # is rejected after 9 rows instead of 65.
+    if grid.rows >= 4 * _COARSE_ROW_STEP:
+        coarse = grid.rows // _COARSE_ROW_STEP
+        if _checks.row_elevation_medians(xyz, grid_sample(grid, _COARSE_ROW_STEP), med,
+                                         spread, counts, 0.0, _MIN_ROW_SAMPLES) < coarse:
+            return False
     measured = _checks.row_elevation_medians(xyz, grid_sample(grid), med, spread, counts,
                                              0.0, _MIN_ROW_SAMPLES)
     if measured < grid.rows:
