@@ -117,8 +117,8 @@ def assess(
     match = compare(structure, layout) if layout is not None else None
     scale = None
     if check_units:
-        ok, seen = units_compatible(profile, scan.intensity, evidence)
         scale = profile.detect_intensity_scale(scan.intensity, evidence)
+        ok, seen = units_compatible(profile, scan.intensity, evidence, scale)
     else:
         ok, seen = True, "intensity scale given by the client"
     return Assessment(name, layout, match, ok, seen, profile.intensity_units, scale)

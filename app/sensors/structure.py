@@ -178,7 +178,8 @@ def measure(scan: Scan, profiles: Iterable[SensorProfile] = ()) -> ScanStructure
 
 
 def units_compatible(profile: SensorProfile, intensity: npt.NDArray[np.float32],
-                     evidence: IntensityEvidence | None = None) -> tuple[bool, str]:
+                     evidence: IntensityEvidence | None = None,
+                     scale: float | None = None) -> tuple[bool, str]:
     """Can ``intensity`` be in ``profile``'s units? (compatible, what was seen).
 
     After the profile's own scale detection (raw/65535, 8-bit/255, ...):
@@ -187,12 +188,14 @@ def units_compatible(profile: SensorProfile, intensity: npt.NDArray[np.float32],
       are not counts, e.g. KITTI remission);
     * 8-bit units (``max_raw_intensity <= 255``) also need integers;
     * fraction units (``max_raw_intensity <= 1``): values within 0..max.
-    No finite value at all is compatible with anything (nothing to label).
+    No finite value at all is compatible with anything (nothing to label). ``scale``: the
+    profile's detected scale for these values, when the caller has it.
     """
     ev = evidence or intensity_evidence(intensity)
     if ev.count == 0:
         return True, "no finite intensity"
-    scale = profile.detect_intensity_scale(intensity, ev)
+    if scale is None:
+        scale = profile.detect_intensity_scale(intensity, ev)
     peak = ev.peak * scale
     integral = ev.integral or scale != 1.0
     limit = profile.max_raw_intensity
