@@ -196,9 +196,9 @@ def check_explicit(
     evidence: IntensityEvidence | None = None,
 ) -> RoutingDecision:
     """The decision for ``sensor=name`` (``evidence`` as in :func:`route`); NoMatchingProfile
-    (an InvalidParameter, 422) when the
-    scan contradicts it: its message says what was seen and expected, its one candidate (the
-    named profile) carries every mismatch with the numbers.
+    (an InvalidParameter, 422) when the scan contradicts it: its message says what was seen
+    and expected, its one candidate (the named profile) carries every mismatch with the
+    numbers.
 
     A contradiction is a measured structure that does not match the profile's layout (another
     beam count, other beam elevations) or intensity values outside its units (not checked when
