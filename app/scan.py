@@ -148,7 +148,8 @@ class IntensityEvidence:
     Attributes:
         count: finite values. low, peak: their minimum and maximum (0 when none).
         integral: the evenly spaced sample of the finite values is all integers.
-        nonzero_sample: (<= 4096,) float64, evenly spaced finite values > 0.
+        nonzero_sample: (M,) float64, evenly spaced finite values > 0 (every
+            ``max(1, m // 4096)``-th of the m such values: M < 8192).
     """
 
     count: int
