@@ -8,7 +8,7 @@ import numpy.typing as npt
 import pytest
 
 from app.pipeline.geometry import grid_is_plausible
-from app.pipeline.geometry.estimate import grid_sample
+from app.pipeline.geometry.estimate import grid_sample, rows_form_image
 from app.pipeline.geometry.stagger import _row_medians
 from app.pipeline.kernels.checks import row_elevation_medians
 from app.scan import Grid
@@ -80,17 +80,7 @@ def test_plausibility_decisions_are_unchanged() -> None:
 
 def full_check(xyz: F32, grid: Grid) -> bool:
     """grid_is_plausible's rule on every row (no early stop), as the service had it."""
-    med, spread, counts = served_row_stats(xyz, grid)
-    rows = np.flatnonzero(counts >= 4)
-    if rows.size < max(3, grid.rows // 4):
-        return False
-    m = med[rows]
-    step = np.diff(m) / np.diff(rows)
-    if not np.all(step < 0):
-        return False
-    gap = np.minimum(np.r_[np.inf, -step], np.r_[-step, np.inf])
-    ratio = spread[rows] / gap
-    return bool(np.median(ratio) < 0.25 and np.percentile(ratio, 90) < 0.5)
+    return rows_form_image(*served_row_stats(xyz, grid))
 
 
 @pytest.mark.parametrize("order", ["column-major", "beam-major"])

@@ -121,16 +121,21 @@ def grid_is_plausible(xyz: F32, grid: Grid) -> bool:
     # order whose first rows look right (64x2048 column-major read as 128x1024: 64 of them)
     # is rejected after 9 rows instead of 65.
     if grid.rows >= 4 * _COARSE_ROW_STEP:
-        coarse = grid.rows // _COARSE_ROW_STEP
-        if _checks.row_elevation_medians(xyz, grid_sample(grid, _COARSE_ROW_STEP), med,
-                                         spread, counts, 0.0, _MIN_ROW_SAMPLES) < coarse:
+        coarse = grid_sample(grid, _COARSE_ROW_STEP)
+        if _checks.row_elevation_medians(xyz, coarse, med, spread, counts, 0.0,
+                                         _MIN_ROW_SAMPLES) < coarse.shape[0]:
             return False
     measured = _checks.row_elevation_medians(xyz, grid_sample(grid), med, spread, counts,
                                              0.0, _MIN_ROW_SAMPLES)
-    if measured < grid.rows:
-        return False
+    return measured == grid.rows and rows_form_image(med, spread, counts)
+
+
+def rows_form_image(med: npt.NDArray[np.float64], spread: npt.NDArray[np.float64],
+                    counts: npt.NDArray[np.int64]) -> bool:
+    """:func:`grid_is_plausible`'s rule on every row's statistics (H,) each: median elevation
+    and its median absolute deviation (radians), sampled returns."""
     rows = np.flatnonzero(counts >= _MIN_ROW_SAMPLES)
-    if rows.size < max(3, grid.rows // 4):
+    if rows.size < max(3, counts.size // 4):
         return False
     m = med[rows]
     step = np.diff(m) / np.diff(rows)
