@@ -6,6 +6,7 @@ How ``app.pipeline.features.DEFAULT_FEATURES`` and ``TRANSFERABLE_FEATURES`` wer
 each set, with the shipped fused configuration otherwise:
 
 * ``os1_blocks``: held-out blocks of RELLIS-3D ``os1/000001`` (paper and all-labelled mIoU);
+  ``os1_blocks_coarser``: the same blocks sampled as at 2 and 3 times their range (paper);
 * ``kitti_blocks``: held-out blocks of SemanticKITTI ``seq00`` frames 0-2 (SemanticKITTI groups);
 * ``kitti_to_os1``: a model fitted on the three KITTI frames, run on the OS1 scan (another
   recording and sensor; paper protocol);
@@ -34,8 +35,10 @@ from app.fitting.fused_train import FusedConfig, fit_fused
 from app.fitting.labelled import (
     BLOCKS,
     LabelledScan,
+    coarse_copies,
     fold_rows,
     fused_labels,
+    geometric_segmenter,
     point_features,
     prepare,
 )
@@ -50,6 +53,7 @@ from app.pipeline.features import (
     TRANSFERABLE_FEATURES,
     FeatureParams,
 )
+from app.pipeline.segmenter import Segmenter
 from app.profiles import builtin_profiles
 
 #: The candidate sets: name -> feature names.
@@ -62,9 +66,11 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
 
 
 def _cross(model_cfg: FusedConfig, train: Sequence[LabelledScan],
-           test: Sequence[LabelledScan], near_range_m: float) -> dict[str, Any]:
-    """Fit on every labelled point of ``train``, score on ``test`` (features of the test
-    scans computed with the model's own parameters, as a shipped model would)."""
+           test: Sequence[LabelledScan], near_range_m: float, seg: Segmenter) -> dict[str, Any]:
+    """Fit on every labelled point of ``train`` (and their coarse copies, made by ``seg``, the
+    training scans' segmenter), score on ``test`` (features of the test scans computed with
+    the model's own parameters, as a shipped model would)."""
+    train = [*train, *(c for d in train for c in coarse_copies(d, seg, model_cfg.coarse_copies))]
     everything = [np.ones(len(d.scan), dtype=bool) for d in train]
     model = fit_fused(fold_rows(point_features(train, model_cfg), train, everything, model_cfg),
                       model_cfg)
@@ -90,6 +96,8 @@ def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS)) -> dict[str, An
     k_items = uploaded_items(kitti, list(KITTI_FRAMES))
     out: dict[str, Any] = {"computed_on": {
         "os1_blocks": "held-out blocks of RELLIS-3D os1/000001",
+        "os1_blocks_coarser": "the same held-out blocks with every 2nd / 3rd beam and 2 / 3 "
+        "times wider cells (objects sampled as at 2 / 3 times their range), paper protocol",
         "kitti_blocks": "held-out blocks of SemanticKITTI seq00 frames 0-2",
         "kitti_to_os1": "fitted on SemanticKITTI seq00 frames 0-2, scored on RELLIS os1/000001",
         "os1_to_kitti": "fitted on RELLIS os1/000001, scored on SemanticKITTI seq00 0-2",
@@ -98,18 +106,22 @@ def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS)) -> dict[str, An
         names = FEATURE_SETS[name]
         cfg = FusedConfig(features=names)
         kcfg = FusedConfig(features=names, params=FeatureParams(target_cols=1024))
-        v_os = fit_fused_streaming(FusedPlan(ouster, None, cfg, BLOCKS), os_items,
-                                   final=False).validation["fused_smoothed"]
+        val_os = fit_fused_streaming(FusedPlan(ouster, None, cfg, BLOCKS), os_items,
+                                     final=False).validation
+        v_os = val_os["fused_smoothed"]
         v_k = fit_fused_streaming(FusedPlan(hdl, q, kcfg, BLOCKS, "semantickitti"), k_items,
                                   final=False).validation["fused_smoothed"]
         out["sets"][name] = {
             "features": list(names),
             "os1_blocks": {k: v_os[k]["miou"] for k in ("paper_protocol", "all_labelled")},
+            "os1_blocks_coarser": {k: v["paper_protocol"]["miou"]
+                                   for k, v in val_os["coarser_sampling"].items()
+                                   if k != "computed_on"},
             "kitti_blocks": v_k["semantickitti"]["iou"],
-            "kitti_to_os1": _cross(kcfg, k_data, os_data, ouster.near_range_m)[
-                "paper_protocol"],
-            "os1_to_kitti": _cross(cfg, os_data, k_data, hdl.near_range_m)[
-                "semantickitti"]["iou"],
+            "kitti_to_os1": _cross(kcfg, k_data, os_data, ouster.near_range_m,
+                                   geometric_segmenter(hdl, q))["paper_protocol"],
+            "os1_to_kitti": _cross(cfg, os_data, k_data, hdl.near_range_m,
+                                   geometric_segmenter(ouster))["semantickitti"]["iou"],
         }
         print(json.dumps({name: out["sets"][name]}, default=float), file=sys.stderr, flush=True)
     return out

@@ -53,7 +53,9 @@ from app.fitting.labelled import (
     CONFIDENCE_GRID,
     FoldSpec,
     LabelledScan,
+    coarse_copies,
     geometric_segmenter,
+    groupings,
     predict_modes,
     prepare_scan,
     reflectivity,
@@ -62,7 +64,7 @@ from app.fitting.labelled import (
 from app.fitting.protocols import ProtocolScorers
 from app.fitting.reservoir import RowSample, row_keys
 from app.fitting.scans import ScanItem
-from app.pipeline.features import PointFeatures, compute_features, phases
+from app.pipeline.features import PointFeatures, compute_features
 from app.pipeline.fused import SmoothingParams, point_confidence, smooth_labels
 from app.pipeline.segmenter import PROFILE_FILE, Q_FILE, Segmenter
 from app.profiles import QModel, SensorProfile
@@ -196,9 +198,16 @@ class ScanScores:
                     for k in score_keys()})
 
 
+#: The coarse copies every fold's model is also scored on (``coarser_sampling`` of the
+#: validation entry; organised scans only).
+COARSE_SCORED: tuple[int, ...] = (2, 3)
+
+
 def score_keys() -> list[str]:
-    """The models every fold scores: no smoothing, smoothing, smoothing + each threshold."""
-    return ["fused", "fused_smoothed", *(f"conf:{t:g}" for t in CONFIDENCE_GRID)]
+    """The models every fold scores: no smoothing, smoothing, smoothing + each threshold,
+    smoothing on each coarse copy of the held-out parts."""
+    return ["fused", "fused_smoothed", *(f"conf:{t:g}" for t in CONFIDENCE_GRID),
+            *(f"coarse:{k}" for k in COARSE_SCORED)]
 
 
 # ------------------------------------------------------------------- per-scan work (workers)
@@ -270,19 +279,24 @@ def hash_base_files(h: Any, base_files: Mapping[str, bytes] | None) -> None:
 
 
 def labelled_stats(d: LabelledScan, pfs: Sequence[PointFeatures], masks: Sequence[
-        tuple[np.ndarray, np.ndarray]], digest: str, plan: FusedPlan) -> ScanStats:
+        tuple[np.ndarray, np.ndarray]], digest: str, plan: FusedPlan,
+                   copies: Sequence[tuple[LabelledScan, Sequence[PointFeatures], Sequence[
+                       tuple[np.ndarray, np.ndarray]]]] = ()) -> ScanStats:
     """Pass-1 statistics of one featurised scan (``pfs``: its feature groupings; ``masks``:
-    the folds' (train, test) masks; ``digest``: its content key, seeding its row keys)."""
+    the folds' (train, test) masks; ``digest``: its content key, seeding its row keys;
+    ``copies``: (coarse copy, its groupings, its masks), whose rows join the sample)."""
     cfg = plan.cfg
     n_sub = plan.n_subsets
-    member = np.full(len(d.scan), np.uint32(1 << (n_sub - 1)), dtype=np.uint32)
-    for k, (train, _) in enumerate(masks):
-        member[train] |= np.uint32(1 << k)
     parts = []
-    for p, pf in enumerate(pfs):
-        known, lp = labelled_rows(pf, d.labels, cfg)
-        keys = row_keys(digest, cfg.seed, p, len(lp))
-        parts.append((pf.matrix[known], lp[known], keys[known], member[pf.points[known]]))
+    for c, (g, g_pfs, g_masks) in enumerate([(d, pfs, masks), *copies]):
+        member = np.full(len(g.scan), np.uint32(1 << (n_sub - 1)), dtype=np.uint32)
+        for k, (train, _) in enumerate(g_masks):
+            member[train] |= np.uint32(1 << k)
+        for p, pf in enumerate(g_pfs):
+            known, lp = labelled_rows(pf, g.labels, cfg)
+            # A copy's rows get keys of their own (grouping numbers after the scan's).
+            keys = row_keys(digest, cfg.seed, p + 1000 * c, len(lp))
+            parts.append((pf.matrix[known], lp[known], keys[known], member[pf.points[known]]))
     # Every grouping's rows in one sample (one sort: the bottom-k of their union).
     x, y, keys, bits = (np.concatenate(c) for c in zip(*parts, strict=True))
     sample = RowSample.of_rows(cfg.max_rows_per_class, n_sub, x, y, keys, bits)
@@ -309,10 +323,11 @@ def scan_stats(job: tuple[ScanItem, str], plan: FusedPlan) -> ScanStats | ScanFa
         return loaded
     item, digest, d = loaded
     cfg = plan.cfg
-    pfs = [compute_features(d.scan.xyz, d.features, d.features.grid, cfg.params, cfg.features,
-                            phase=p) for p in phases(d.features.grid, cfg.params)]
+    seg, _ = _segmenters(plan)
+    copies = [(c, groupings(c, cfg), plan.folds.masks(c.scan.xyz, item.recording))
+              for c in coarse_copies(d, seg, cfg.coarse_copies)]
     masks = plan.folds.masks(d.scan.xyz, item.recording)
-    stats = labelled_stats(d, pfs, masks, digest, plan)
+    stats = labelled_stats(d, groupings(d, cfg), masks, digest, plan, copies)
     _, base = _segmenters(plan)
     if base is not None:
         assert base.classifier is not None  # from_files always loads the mode table
@@ -334,18 +349,32 @@ def scan_scores(job: tuple[ScanItem, str], plan: FusedPlan,
         return loaded
     item, _, d = loaded
     cfg = plan.cfg
-    served = phases(d.features.grid, cfg.params)[0]
-    pf = compute_features(d.scan.xyz, d.features, d.features.grid, cfg.params, cfg.features,
-                          phase=served)
-    masks = plan.folds.masks(d.scan.xyz, item.recording)
-    return score_scan(d, pf, masks, models, plan)
+    scores = score_scan(d, _served(d, cfg), plan.folds.masks(d.scan.xyz, item.recording),
+                        models, plan)
+    # The held-out parts once more, as a sensor with coarser sampling sees them: how the
+    # models do on objects at 2-3x the ranges of the recording (never trained on: the
+    # held-out parts of a copy are those of its scan).
+    seg, _ = _segmenters(plan)
+    for c in coarse_copies(d, seg, COARSE_SCORED):
+        part = score_scan(c, _served(c, cfg), plan.folds.masks(c.scan.xyz, item.recording),
+                          models, plan, keys=("fused_smoothed",))
+        scores.scorers[f"coarse:{c.coarse}"].merge(part.scorers["fused_smoothed"])
+    return scores
+
+
+def _served(d: LabelledScan, cfg: FusedConfig) -> PointFeatures:
+    """The served feature grouping of a labelled scan (or copy)."""
+    return compute_features(d.scan.xyz, d.features, d.features.grid,
+                            d.feature_params(cfg.params), cfg.features, phase=0)
 
 
 def score_scan(d: LabelledScan, pf: PointFeatures, masks: Sequence[tuple[np.ndarray, np.ndarray]],
-               models: Sequence[FusedMLPClassifier | None], plan: FusedPlan) -> ScanScores:
+               models: Sequence[FusedMLPClassifier | None], plan: FusedPlan,
+               keys: tuple[str] | None = None) -> ScanScores:
     """Confusion counts of one featurised scan (served grouping ``pf``) under every fold
     model on that fold's test mask (a fold without a model, or without test points, adds
-    nothing)."""
+    nothing); ``keys``: ``("fused_smoothed",)`` scores the served model only (default: also
+    unsmoothed and every threshold)."""
     near, sk = plan.profile.near_range_m, plan.semantickitti
     scores = ScanScores({k: ProtocolScorers(near, sk) for k in score_keys()})
     for model, (_, test) in zip(models, masks, strict=True):
@@ -358,10 +387,12 @@ def score_scan(d: LabelledScan, pf: PointFeatures, masks: Sequence[tuple[np.ndar
         truth = d.truth[idx] if d.truth is not None else None
         logits = model.predict_logits(pf.matrix)
         classes = tuple(int(c) for c in model.classes_)
-        raw = smooth_labels(logits, pf, classes, SmoothingParams(0))[idx]
-        scores.scorers["fused"].add(gt, raw, rng, None, truth)
         lab = smooth_labels(logits, pf, classes, plan.cfg.smoothing)[idx]
         scores.scorers["fused_smoothed"].add(gt, lab, rng, None, truth)
+        if keys is not None:
+            continue
+        raw = smooth_labels(logits, pf, classes, SmoothingParams(0))[idx]
+        scores.scorers["fused"].add(gt, raw, rng, None, truth)
         conf = point_confidence(logits, pf)[idx]
         for t in CONFIDENCE_GRID:
             with np.errstate(invalid="ignore"):
@@ -565,6 +596,14 @@ def fused_validation(scores: ScanScores, plan: FusedPlan, n_extra: int = 0) -> d
         "fused_confidence": {f"{t:g}": scores.scorers[f"conf:{t:g}"].result()
                              for t in CONFIDENCE_GRID},
     })
+    coarse = {f"{k}x": scores.scorers[f"coarse:{k}"].result() for k in COARSE_SCORED}
+    if any(r["paper_protocol"]["points"] for r in coarse.values()):
+        out["coarser_sampling"] = {
+            "computed_on": "the same held-out parts with every k-th beam, featurised with k "
+            "times wider cells: their objects sampled as at k times their range "
+            "(app.fitting.augment); fused model + smoothing",
+            **coarse,
+        }
     return out
 
 

@@ -69,6 +69,10 @@ class FusedConfig:
     min_class_rows: classes with fewer training rows are not learned (their rows dropped).
     features, params: the feature columns and their parameters. smoothing: applied after the
         model when serving.
+    coarse_copies: also train on each organised scan as a sensor with k times coarser
+        angular sampling sees it, for every factor k here (every k-th beam, k times wider
+        cells: its objects as at k times their range; :mod:`app.fitting.augment`). No effect on
+        unorganised scans; copies are never scored.
     """
 
     hidden: tuple[int, ...] = (32,)
@@ -83,10 +87,15 @@ class FusedConfig:
     features: tuple[str, ...] = DEFAULT_FEATURES
     params: FeatureParams = field(default_factory=FeatureParams)
     smoothing: SmoothingParams = field(default_factory=SmoothingParams)
+    coarse_copies: tuple[int, ...] = (2,)
     seed: int = 0
 
     def __post_init__(self) -> None:
         check_feature_names(self.features)
+        if any(not 2 <= int(k) <= 8 for k in self.coarse_copies) or (
+                list(self.coarse_copies) != sorted(set(self.coarse_copies))):
+            raise InvalidParameter(
+                f"coarse_copies must be increasing factors in 2..8, got {list(self.coarse_copies)}")
         if self.max_rows_per_class < 10:
             raise InvalidParameter("max_rows_per_class must be at least 10")
         if self.classes not in ("labelled", "paper"):
@@ -105,6 +114,7 @@ class FusedConfig:
         d = asdict(self)
         d["hidden"] = list(self.hidden)
         d["features"] = list(self.features)
+        d["coarse_copies"] = list(self.coarse_copies)
         return d
 
 

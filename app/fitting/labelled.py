@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from app.datasets import semantickitti
 from app.errors import InvalidParameter
+from app.fitting.augment import coarse_params, coarse_scan
 from app.fitting.fused_train import FusedConfig, FusedMLPClassifier, training_rows
 from app.fitting.protocols import check_rellis_ids
 from app.fitting.validation import azimuth_sector_folds
@@ -27,7 +28,7 @@ from app.formats import semantic_ids
 from app.pipeline.alpha import AlphaPredictor, GeometricAlpha
 from app.pipeline.calibration import calibrated_intensity
 from app.pipeline.classify import ModeClassifier, ModeTable
-from app.pipeline.features import PointFeatures, compute_features, phases
+from app.pipeline.features import FeatureParams, PointFeatures, compute_features, phases
 from app.pipeline.fused import SmoothingParams, point_confidence, smooth_labels
 from app.pipeline.segmenter import ScanFeatures, Segmenter
 from app.profiles import PAPER_CLASSES, QModel, SensorProfile
@@ -40,7 +41,8 @@ CLASS_IDS = list(PAPER_CLASSES.values())
 class LabelledScan:
     """A scan, its per-point features (geometric α) and its semantic ids (N,) uint32 (RELLIS-3D
     ids; ``truth``: the label file's own ids in ``ontology``, e.g. SemanticKITTI's, for that
-    dataset's protocol)."""
+    dataset's protocol). ``coarse``: 1 for a scan as recorded, k for its coarse copy (every
+    k-th beam, featurised with k times wider cells: :func:`coarse_copies`)."""
 
     scan: Scan
     features: ScanFeatures
@@ -48,6 +50,38 @@ class LabelledScan:
     source: str
     ontology: str = "rellis"
     truth: Labels | None = None
+    coarse: int = 1
+
+    def feature_params(self, params: FeatureParams) -> FeatureParams:
+        """The parameters this scan is featurised with (a coarse copy's cells are wider)."""
+        return coarse_params(params, self.coarse) if self.coarse > 1 else params
+
+
+def coarse_copies(d: LabelledScan, seg: Segmenter, factors: Sequence[int]) -> list[LabelledScan]:
+    """The coarse copies of an organised labelled scan, one per factor (see
+    :mod:`app.fitting.augment`), featurised by ``seg`` (the scan's own geometric-α segmenter)
+    with the scan's intensity scale; none for an unorganised scan or a copy."""
+    grid = d.features.grid
+    if grid is None or d.coarse != 1:
+        return []
+    out = []
+    for k in factors:
+        copy = coarse_scan(d.scan.with_grid(grid, checked=True), k)
+        if copy is None:
+            continue
+        scan, idx = copy
+        out.append(LabelledScan(
+            scan, seg.features(scan, intensity_scale=d.features.intensity_scale),
+            d.labels[idx], d.source, d.ontology, None if d.truth is None else d.truth[idx], k))
+    return out
+
+
+def groupings(d: LabelledScan, cfg: FusedConfig) -> list[PointFeatures]:
+    """The fused features of a labelled scan, one per training grouping (:func:`phases`);
+    element 0 is the grouping that is served."""
+    params = d.feature_params(cfg.params)
+    return [compute_features(d.scan.xyz, d.features, d.features.grid, params, cfg.features,
+                             phase=p) for p in phases(d.features.grid, params)]
 
 
 def _digest(scan: Scan) -> str:
@@ -127,9 +161,7 @@ def point_features(
     scan). Element 0 is the grouping that is served; all groupings are training data (the
     same definition, as if the scan had started a few columns later: 4x the rows of a
     2048-column scan)."""
-    return [[compute_features(d.scan.xyz, d.features, d.features.grid, cfg.params,
-                              cfg.features, phase=p)
-             for p in phases(d.features.grid, cfg.params)] for d in data]
+    return [groupings(d, cfg) for d in data]
 
 
 def fold_rows(

@@ -1,0 +1,62 @@
+"""Training-data augmentation: a labelled scan as a sensor with coarser angular sampling sees it.
+
+One labelled scan holds each object at one range only (the RELLIS-3D ``000001`` person stands
+at 6.2-6.6 m), while every window feature of the fused model (:mod:`app.pipeline.features`)
+depends on how many beams and columns fall on an object, i.e. on its range: at k times the
+range a sensor puts k times fewer beams and columns on it. Keeping every k-th beam of a scan
+and featurising it with ``target_cols / k`` cells gives each object the sampling it would
+have at k times its range, *with its own points*: no holes, no invented returns, the same
+metric heights and the same range-corrected intensity (``ln(1 + I R²)`` does not change with
+the range). What is not simulated: the lower raw signal and its noise at the larger range,
+and the shallower incidence on the ground.
+
+The coarse copy is featurised exactly as a scan of that sampling would be served (its own
+normals, stagger and windows), its rows join the training sample like the scan's other
+feature groupings, and nothing of it is ever scored: held-out parts are always the scans as
+recorded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import numpy.typing as npt
+
+from app.errors import InvalidParameter
+from app.pipeline.features import FeatureParams
+from app.scan import Grid, Scan
+
+Index = npt.NDArray[np.intp]
+
+
+def coarse_points(scan: Scan, factor: int) -> Index | None:
+    """(M,) indices, in the scan's flat order, of the points of every ``factor``-th beam of an
+    organised scan (rows 0, k, 2k, ... of its range image; the sub-image keeps the grid's
+    order), or None for an unorganised scan (no beams to keep)."""
+    if factor < 2:
+        raise InvalidParameter(f"a coarse copy needs a factor of at least 2, got {factor}")
+    grid = scan.grid
+    if grid is None or grid.rows < 2 * factor:
+        return None
+    image = grid.to_image(np.arange(grid.size, dtype=np.intp))[::factor]
+    return Grid(image.shape[0], grid.cols, grid.order).to_flat(image)
+
+
+def coarse_scan(scan: Scan, factor: int) -> tuple[Scan, Index] | None:
+    """(the scan with every ``factor``-th beam, the indices of its points in ``scan``), or None
+    when the scan is unorganised or has fewer than ``2 factor`` beams."""
+    idx = coarse_points(scan, factor)
+    if idx is None:
+        return None
+    assert scan.grid is not None
+    grid = Grid(len(idx) // scan.grid.cols, scan.grid.cols, scan.grid.order)
+    extra = {k: np.asarray(v)[idx] for k, v in scan.extra.items()}
+    # Every k-th row of a range image is one (its rows' elevations still fall).
+    return Scan(scan.xyz[idx], scan.intensity[idx], grid, extra, scan.grid_checked), idx
+
+
+def coarse_params(params: FeatureParams, factor: int) -> FeatureParams:
+    """The feature parameters of a coarse copy: ``factor`` times wider cells (the windows
+    keep their cell counts, so they span what they would at ``factor`` times the range)."""
+    return dataclasses.replace(params, target_cols=max(1, params.target_cols // factor))
