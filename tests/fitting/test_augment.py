@@ -25,7 +25,7 @@ TINY = FusedConfig(hidden=(8,), epochs=2, max_rows_per_class=800, min_class_rows
 def test_coarse_points_are_every_kth_beam_in_the_grid_order(order: str) -> None:
     grid = Grid(6, 4, order)  # type: ignore[arg-type]
     image = grid.to_image(np.arange(24))
-    idx = coarse_points(Scan(np.zeros((24, 3)), np.zeros(24), grid), 2)
+    idx = coarse_points(Scan(np.zeros((24, 3), np.float32), np.zeros(24, np.float32), grid), 2)
     assert idx is not None
     # Rows 0, 2, 4 of the image, flattened as a 3 x 4 grid of the same order.
     np.testing.assert_array_equal(Grid(3, 4, order).to_image(idx),  # type: ignore[arg-type]
