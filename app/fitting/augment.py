@@ -24,18 +24,22 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import InvalidParameter
-from app.pipeline.features import FeatureParams
+from app.pipeline.features import FeatureParams, beam_rows
 from app.scan import Grid, Scan
 
 Index = npt.NDArray[np.intp]
+
+
+def _check(factor: int) -> None:
+    if factor < 2:
+        raise InvalidParameter(f"a coarse copy needs a factor of at least 2, got {factor}")
 
 
 def coarse_points(scan: Scan, factor: int) -> Index | None:
     """(M,) indices, in the scan's flat order, of the points of every ``factor``-th beam of an
     organised scan (rows 0, k, 2k, ... of its range image; the sub-image keeps the grid's
     order), or None for an unorganised scan (no beams to keep)."""
-    if factor < 2:
-        raise InvalidParameter(f"a coarse copy needs a factor of at least 2, got {factor}")
+    _check(factor)
     grid = scan.grid
     if grid is None or grid.rows < 2 * factor:
         return None
@@ -54,6 +58,40 @@ def coarse_scan(scan: Scan, factor: int) -> tuple[Scan, Index] | None:
     extra = {k: np.asarray(v)[idx] for k, v in scan.extra.items()}
     # Every k-th row of a range image is one (its rows' elevations still fall).
     return Scan(scan.xyz[idx], scan.intensity[idx], grid, extra, scan.grid_checked), idx
+
+
+def coarse_beam_points(
+    xyz: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_],
+    ring: npt.ArrayLike | None, factor: int,
+) -> tuple[Index, npt.NDArray[np.int64]] | None:
+    """The valid points of every ``factor``-th beam of an unorganised scan, in scan order, and
+    their beam numbers in the copy ((M,) intp indices, (M,) int64 beams 0, 1, ...), or None
+    with fewer than ``2 factor`` beams.
+
+    The beams are the scan's rings when it has them (``ring``: any integer ids, ranked by mean
+    elevation), else the peaks of its elevation histogram
+    (:func:`app.pipeline.features.beam_rows`): the rows the features' projection uses.
+    """
+    _check(factor)
+    idx = np.flatnonzero(valid)
+    if ring is not None:
+        r = np.asarray(ring)[idx].astype(np.int64)
+        ids, rank = np.unique(r, return_inverse=True)
+        z = np.asarray(xyz[idx, 2], dtype=np.float64)
+        d = np.linalg.norm(np.asarray(xyz[idx], dtype=np.float64), axis=1)
+        elev = np.bincount(rank, z / np.maximum(d, 1e-9)) / np.bincount(rank)
+        order = np.empty(ids.size, dtype=np.int64)
+        order[np.argsort(-elev, kind="stable")] = np.arange(ids.size)  # 0 = top beam
+        beam, count = order[rank], int(ids.size)
+    else:
+        p = np.asarray(xyz[idx], dtype=np.float64)
+        el = np.degrees(np.arcsin(np.clip(p[:, 2] / np.linalg.norm(p, axis=1), -1.0, 1.0)))
+        rows, count = beam_rows(el.astype(np.float32))
+        beam = rows.astype(np.int64)
+    if count < 2 * factor:
+        return None
+    keep = beam % factor == 0
+    return idx[keep], beam[keep] // factor
 
 
 def coarse_params(params: FeatureParams, factor: int) -> FeatureParams:

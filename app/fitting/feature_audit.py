@@ -14,6 +14,8 @@ each set, with the shipped fused configuration otherwise:
 
 Selection rule (applied by hand when the defaults were set, recorded here): the set with the
 best OS1 blocks that does not lose on ``kitti_to_os1``; for the HDL-64E the best KITTI blocks.
+The coarse copies (``FusedConfig.coarse_copies``, set ``default, no coarse copies`` without
+them): kept where they do not lose on ``os1_blocks`` and gain on ``os1_blocks_coarser``.
 """
 
 from __future__ import annotations
@@ -56,12 +58,17 @@ from app.pipeline.features import (
 from app.pipeline.segmenter import Segmenter
 from app.profiles import builtin_profiles
 
+#: The default features fitted without coarse copies (``FusedConfig.coarse_copies``), to
+#: measure what the copies do.
+NO_COPIES = "default, no coarse copies"
+
 #: The candidate sets: name -> feature names.
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "default": DEFAULT_FEATURES,
     "default+position": (*DEFAULT_FEATURES, *POSITION_FEATURES),
     "catalogue": FEATURE_NAMES,
     "catalogue-position (transferable)": TRANSFERABLE_FEATURES,
+    NO_COPIES: DEFAULT_FEATURES,
 }
 
 
@@ -104,8 +111,10 @@ def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS)) -> dict[str, An
     }, "sets": {}}
     for name in sets:
         names = FEATURE_SETS[name]
-        cfg = FusedConfig(features=names)
-        kcfg = FusedConfig(features=names, params=FeatureParams(target_cols=1024))
+        copies: tuple[int, ...] = () if name == NO_COPIES else FusedConfig().coarse_copies
+        cfg = FusedConfig(features=names, coarse_copies=copies)
+        kcfg = FusedConfig(features=names, params=FeatureParams(target_cols=1024),
+                           coarse_copies=copies)
         val_os = fit_fused_streaming(FusedPlan(ouster, None, cfg, BLOCKS), os_items,
                                      final=False).validation
         v_os = val_os["fused_smoothed"]

@@ -10,6 +10,7 @@ would run it.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ import numpy.typing as npt
 
 from app.datasets import semantickitti
 from app.errors import InvalidParameter
-from app.fitting.augment import coarse_params, coarse_scan
+from app.fitting.augment import coarse_beam_points, coarse_params, coarse_scan
 from app.fitting.fused_train import FusedConfig, FusedMLPClassifier, training_rows
 from app.fitting.protocols import check_rellis_ids
 from app.fitting.validation import azimuth_sector_folds
@@ -58,21 +59,39 @@ class LabelledScan:
 
 
 def coarse_copies(d: LabelledScan, seg: Segmenter, factors: Sequence[int]) -> list[LabelledScan]:
-    """The coarse copies of an organised labelled scan, one per factor (see
-    :mod:`app.fitting.augment`), featurised by ``seg`` (the scan's own geometric-α segmenter)
-    with the scan's intensity scale; none for an unorganised scan or a copy."""
-    grid = d.features.grid
-    if grid is None or d.coarse != 1:
+    """The coarse copies of a labelled scan, one per factor (see :mod:`app.fitting.augment`),
+    featurised by ``seg`` (the scan's own geometric-α segmenter) with the scan's intensity
+    scale; none of a copy. An organised scan keeps every k-th row of its range image; an
+    unorganised one every k-th of its beams (its rings, else its elevation histogram's), and
+    rings it has (its own field, or recovered from its order) stay the rows of its copy's
+    projection."""
+    if d.coarse != 1:
         return []
+    grid, f = d.features.grid, d.features
     out = []
     for k in factors:
-        copy = coarse_scan(d.scan.with_grid(grid, checked=True), k)
-        if copy is None:
-            continue
-        scan, idx = copy
-        out.append(LabelledScan(
-            scan, seg.features(scan, intensity_scale=d.features.intensity_scale),
-            d.labels[idx], d.source, d.ontology, None if d.truth is None else d.truth[idx], k))
+        ring = None
+        if grid is not None:
+            copy = coarse_scan(d.scan.with_grid(grid, checked=True), k)
+            if copy is None:
+                continue
+            scan, idx = copy
+        else:
+            beams = coarse_beam_points(d.scan.xyz, f.valid, f.ring, k)
+            if beams is None:
+                continue
+            idx, ring = beams
+            extra = {name: np.asarray(v)[idx] for name, v in d.scan.extra.items()}
+            if "ring" in extra:
+                extra["ring"] = ring
+            scan = Scan(d.scan.xyz[idx], d.scan.intensity[idx], None, extra)
+        feats = seg.features(scan, intensity_scale=f.intensity_scale)
+        if f.ring is not None:
+            # Rings recovered from the scan's order do not survive the cut (a copy has half
+            # the lasers): its projection rows are the kept rings, as for the scan.
+            feats = dataclasses.replace(feats, ring=ring)
+        out.append(LabelledScan(scan, feats, d.labels[idx], d.source, d.ontology,
+                                None if d.truth is None else d.truth[idx], k))
     return out
 
 
