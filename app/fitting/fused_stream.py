@@ -4,13 +4,15 @@ number of scans, on this process or a Dask cluster, resumable.
 Two passes over the scans, each a map of a per-scan function (:mod:`app.fitting.cluster`)
 whose results merge exactly and in any order:
 
-1. **featurise** (:func:`scan_stats`): read and featurise a scan; offer its training rows
-   (every feature grouping, every labelled point) to a bottom-k sample per (subset, class)
+1. **featurise** (:func:`scan_stats`): read and featurise a scan and its coarse copies
+   (:mod:`app.fitting.augment`); offer their training rows (every feature grouping, every
+   labelled point) to a bottom-k sample per (subset, class)
    (:class:`app.fitting.reservoir.RowSample`): subset k < K holds the rows of fold k's
    training part, subset K every row (the shipped model); count its labelled points; score
    the base version's mode table on its held-out parts.
 2. **score** (:func:`scan_scores`): featurise again (the served grouping only) and score
-   every fold's model on that fold's held-out part (confusion counts).
+   every fold's model on that fold's held-out part (confusion counts), then on the same part
+   of the scan's 2x and 3x coarse copies (``coarser_sampling``).
 
 Between the passes the client fits the K fold models and the final model on the merged
 sample; so the sample, the fits and the scores are the same whatever the number of workers or
@@ -525,7 +527,8 @@ def fit_fused_streaming(
             kept across runs. skip_bad: leave out scans that cannot be read (listed in
             ``skipped``) instead of stopping with BadInput.
         extra: (scan, feature groupings) of scans of other recordings, featurised by their
-            own profiles, added to every training subset (never scored).
+            own profiles, added to every training subset (never scored; as given, without
+            coarse copies).
         final: also fit the shipped model on every row (False: validation only).
     Raises:
         BadInput: a bad scan (without ``skip_bad``), or no usable scan.
