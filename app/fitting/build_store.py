@@ -21,13 +21,16 @@ Every fit is validated on held-out blocks of its own recording (``validation``).
 fused model is run, as it ships, on the *other* recordings through their own profiles'
 physics (``held_out_recordings``: another recording and, here, always another sensor), and
 pooling another sensor's recording into a profile's training data is measured on the
-held-out blocks (``pooled_training``): pooled only where it helps there. Each run publishes
-new versions (never edits old ones).
+held-out blocks (``pooled_training``): pooled only where it helps there. Before that, each
+fused model is refitted without its coarse copies (``coarse_copies_selection``): shipped
+without them where they cost held-out-block accuracy or gain nothing at coarser sampling.
+Each run publishes new versions (never edits old ones).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -203,10 +206,14 @@ def build(data: Path, store_root: Path, *, activate: bool = True) -> dict[str, A
                                             ontology="semantickitti")),
     }
     fits = {ouster.name: os_fit, velodyne.name: vel_fit, hdl.name: hdl_fit}
-    _pooled(fits, recordings, {
+    uploads = {
         ouster.name: Upload([(os_scan, os_labels)], [OS1_SCAN], "rellis", DEFAULT_FUSED),
+        velodyne.name: Upload([(vel_scan, vel_labels)], [source], "rellis", VELODYNE_FUSED),
         hdl.name: Upload(list(kitti), kitti_sources, "semantickitti", HDL64E_FUSED),
-    })
+    }
+    _select_coarse_copies(fits, uploads)
+    # The VLP-32C's labels are the Ouster scan's, transferred: never pooled with it.
+    _pooled(fits, recordings, {k: v for k, v in uploads.items() if k != velodyne.name})
     for name, fit in fits.items():  # after pooling: the held-out recordings of what ships
         fit.report["held_out_recordings"] = {
             "computed_on": "held-out recordings: the model as it ships run on each other "
@@ -238,6 +245,64 @@ class Upload:
     sources: list[str]
     ontology: str
     cfg: FusedConfig
+
+
+#: A profile ships its fused model without coarse copies when those lower its held-out-block
+#: paper-protocol mIoU by more than this (the one-point rule of the ``min_confidence``
+#: selection) or do not raise its mean over the coarser-sampling blocks.
+COPIES_MAX_LOSS = 1.0
+
+
+def _coarser_mean(validation: dict[str, Any]) -> float:
+    coarse = validation.get("coarser_sampling") or {}
+    scores = [v["paper_protocol"]["miou"] for k, v in coarse.items() if k != "computed_on"]
+    return float(np.mean(scores)) if scores else float("nan")
+
+
+def keep_coarse_copies(with_copies: dict[str, Any], without: dict[str, Any]) -> bool:
+    """:data:`COPIES_MAX_LOSS`'s rule on two fused validation entries of the same blocks."""
+    def paper(v: dict[str, Any]) -> float:
+        return float(v["fused_smoothed"]["paper_protocol"]["miou"])
+
+    return (paper(with_copies) >= paper(without) - COPIES_MAX_LOSS
+            and _coarser_mean(with_copies) > _coarser_mean(without))
+
+
+def _select_coarse_copies(fits: dict[str, FittedVersion], uploads: dict[str, Upload]) -> None:
+    """Refit each profile's fused model without coarse copies (``FusedConfig.coarse_copies``)
+    on the same held-out blocks, ship the better by :data:`COPIES_MAX_LOSS`'s rule and record
+    both in the report's ``coarse_copies_selection`` (``uploads[name].cfg`` becomes the
+    shipped configuration)."""
+    for name, up in uploads.items():
+        fit, copies = fits[name], up.cfg.coarse_copies
+        if not copies:
+            continue
+        plain = dataclasses.replace(up.cfg, coarse_copies=())
+        other = refit_fused({k: v for k, v in fit.files.items() if k != "checksums.json"},
+                            up.pairs, cfg=plain, ontology=up.ontology, sources=up.sources)
+        own, without = fit.report["validation"], other.report["validation"]
+        scores = {label: {"paper_protocol_miou": v["fused_smoothed"]["paper_protocol"]["miou"],
+                          "coarser_sampling_mean_miou": round(_coarser_mean(v), 2)}
+                  for label, v in (("with", own), ("without", without))}
+        keep = keep_coarse_copies(own, without)
+        if not keep:
+            merged = fit.report | {k: other.report[k] for k in (
+                "fused_model", "classifier_selection", "min_confidence_selection")}
+            merged["validation"] = own | without
+            if "validation_interleaved" in merged:
+                merged["validation_interleaved"]["note"] = (
+                    "computed with the coarse copies, which this version does not ship")
+            fits[name] = FittedVersion(other.files, merged)
+            up.cfg = plain
+        fits[name].report["coarse_copies_selection"] = {
+            "computed_on": own["computed_on"],
+            "candidates": {f"coarse copies {list(copies)}": scores["with"],
+                           "no coarse copies": scores["without"]},
+            "shipped": "with the coarse copies" if keep else "without coarse copies",
+            "criterion": f"with, unless they lower the held-out-block paper-protocol mIoU by "
+            f"more than {COPIES_MAX_LOSS:g} or do not raise the mean over the 2x and 3x "
+            "coarser-sampling blocks",
+        }
 
 
 def _pooled(
