@@ -128,19 +128,21 @@ POSITION_FEATURES: tuple[str, ...] = ("sqrt_range", "height_above_sensor_ground"
 #: The default feature set of a fused model: the catalogue without the position features, the
 #: covariance shape features, ``win_range_std`` and ``win_normal_coherence``. Chosen on the
 #: protocols that measure transfer (``make feature-audit``: 8 held-out 45° blocks with a 3°
-#: guard, every labelled class learned, smoothed, paper-protocol mIoU): RELLIS OS1 blocks 37.55
-#: (with the position features 37.34; whole catalogue 36.44, catalogue without position
-#: 37.68, within noise of the default at the cost of the shape features' time); fitted on
-#: SemanticKITTI and run on the RELLIS scan 17.27 (3.74 with the position features, 4.69
-#: whole catalogue, 19.55 catalogue without position).
+#: guard, every labelled class learned, coarse copies, smoothed, paper-protocol mIoU): RELLIS
+#: OS1 blocks 38.28 (with the position features 37.50; whole catalogue 36.44, catalogue
+#: without position 37.55); fitted on SemanticKITTI and run on the RELLIS scan 17.78 (3.30
+#: with the position features, 4.72 whole catalogue, 19.09 catalogue without position, which
+#: costs the shape features' time).
 DEFAULT_FEATURES: tuple[str, ...] = tuple(
     n for n in FEATURE_NAMES
     if n not in (*POSITION_FEATURES, *_SHAPE, "win_range_std", "win_normal_coherence")
 )
 #: The whole catalogue without the position features: the HDL-64E's set (same audit, on
-#: SemanticKITTI's held-out blocks: vegetation 62.47 IoU, terrain 14.92; the default set
-#: 59.04 / 12.59; the whole catalogue 61.31 / 13.35, but its position features do not carry
-#: over to another recording: 4.69 mIoU on the RELLIS scan against 19.55).
+#: SemanticKITTI's held-out blocks: vegetation 61.44 IoU, terrain 12.15; the default set
+#: 60.34 / 10.28; the whole catalogue 60.70 / 28.84, but its position features do not carry
+#: over to another recording: 4.72 mIoU on the RELLIS scan against 19.09). Measured in 2026-12
+#: with coarse copies; without them (the HDL-64E's shipped model, ``coarse_copies_selection``
+#: in its report) this set scored 62.47 / 14.92 in the audit before.
 TRANSFERABLE_FEATURES: tuple[str, ...] = tuple(
     n for n in FEATURE_NAMES if n not in POSITION_FEATURES
 )
