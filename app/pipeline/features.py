@@ -140,9 +140,9 @@ DEFAULT_FEATURES: tuple[str, ...] = tuple(
 #: The whole catalogue without the position features: the HDL-64E's set (same audit, on
 #: SemanticKITTI's held-out blocks: vegetation 61.44 IoU, terrain 12.15; the default set
 #: 60.34 / 10.28; the whole catalogue 60.70 / 28.84, but its position features do not carry
-#: over to another recording: 4.72 mIoU on the RELLIS scan against 19.09). Measured in 2026-12
-#: with coarse copies; without them (the HDL-64E's shipped model, ``coarse_copies_selection``
-#: in its report) this set scored 62.47 / 14.92 in the audit before.
+#: over to another recording: 4.72 mIoU on the RELLIS scan against 19.09). The audit fits
+#: with coarse copies; the HDL-64E ships without them (``coarse_copies_selection`` in its
+#: report), and its held-out blocks then score 62.47 / 14.92.
 TRANSFERABLE_FEATURES: tuple[str, ...] = tuple(
     n for n in FEATURE_NAMES if n not in POSITION_FEATURES
 )
