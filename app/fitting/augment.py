@@ -11,9 +11,12 @@ the range). What is not simulated: the lower raw signal and its noise at the lar
 and the shallower incidence on the ground.
 
 The coarse copy is featurised exactly as a scan of that sampling would be served (its own
-normals, stagger and windows), its rows join the training sample like the scan's other
-feature groupings, and nothing of it is ever scored: held-out parts are always the scans as
-recorded.
+normals, stagger and windows) and its rows join the training sample like the scan's other
+feature groupings. Organised scans keep every k-th row of the range image
+(:func:`coarse_scan`), unorganised ones every k-th of the beams their projection uses
+(:func:`coarse_beam_points`). The held-out parts of every validation are the scans as
+recorded; the copies of those parts are scored only in their own protocol
+(``coarser_sampling``, :mod:`app.fitting.fused_stream`).
 """
 
 from __future__ import annotations
