@@ -28,6 +28,7 @@ import numpy.typing as npt
 
 from app.errors import InvalidParameter
 from app.pipeline.features import FeatureParams, beam_rows
+from app.pipeline.geometry import ring_ranks
 from app.scan import Grid, Scan
 
 Index = npt.NDArray[np.intp]
@@ -50,6 +51,15 @@ def coarse_points(scan: Scan, factor: int) -> Index | None:
     return Grid(image.shape[0], grid.cols, grid.order).to_flat(image)
 
 
+def _take(scan: Scan, idx: Index, grid: Grid | None, **fields: np.ndarray) -> Scan:
+    """The points ``idx`` of ``scan`` (every extra field with them; ``fields`` replace some)."""
+    extra = {k: np.asarray(v)[idx] for k, v in scan.extra.items()}
+    extra.update({k: v for k, v in fields.items() if k in extra})
+    # Every k-th row of a checked range image is one too (its rows' elevations still fall).
+    return Scan(scan.xyz[idx], scan.intensity[idx], grid, extra,
+                scan.grid_checked and grid is not None)
+
+
 def coarse_scan(scan: Scan, factor: int) -> tuple[Scan, Index] | None:
     """(the scan with every ``factor``-th beam, the indices of its points in ``scan``), or None
     when the scan is unorganised or has fewer than ``2 factor`` beams."""
@@ -58,9 +68,7 @@ def coarse_scan(scan: Scan, factor: int) -> tuple[Scan, Index] | None:
         return None
     assert scan.grid is not None
     grid = Grid(len(idx) // scan.grid.cols, scan.grid.cols, scan.grid.order)
-    extra = {k: np.asarray(v)[idx] for k, v in scan.extra.items()}
-    # Every k-th row of a range image is one (its rows' elevations still fall).
-    return Scan(scan.xyz[idx], scan.intensity[idx], grid, extra, scan.grid_checked), idx
+    return _take(scan, idx, grid), idx
 
 
 def coarse_beam_points(
@@ -71,30 +79,40 @@ def coarse_beam_points(
     their beam numbers in the copy ((M,) intp indices, (M,) int64 beams 0, 1, ...), or None
     with fewer than ``2 factor`` beams.
 
-    The beams are the scan's rings when it has them (``ring``: any integer ids, ranked by mean
-    elevation), else the peaks of its elevation histogram
-    (:func:`app.pipeline.features.beam_rows`): the rows the features' projection uses.
+    The beams are the scan's rings when it has usable ones (``ring``: ids ranked by mean
+    elevation, :func:`app.pipeline.geometry.ring_ranks`), else the peaks of its elevation
+    histogram (:func:`app.pipeline.features.beam_rows`): the rows the features' projection
+    uses.
     """
     _check(factor)
     idx = np.flatnonzero(valid)
-    if ring is not None:
-        r = np.asarray(ring)[idx].astype(np.int64)
-        ids, rank = np.unique(r, return_inverse=True)
-        z = np.asarray(xyz[idx, 2], dtype=np.float64)
-        d = np.linalg.norm(np.asarray(xyz[idx], dtype=np.float64), axis=1)
-        elev = np.bincount(rank, z / np.maximum(d, 1e-9)) / np.bincount(rank)
-        order = np.empty(ids.size, dtype=np.int64)
-        order[np.argsort(-elev, kind="stable")] = np.arange(ids.size)  # 0 = top beam
-        beam, count = order[rank], int(ids.size)
+    p = np.asarray(xyz[idx], dtype=np.float64)
+    sin_el = np.clip(p[:, 2] / np.linalg.norm(p, axis=1), -1.0, 1.0)
+    ranked = (ring_ranks(np.asarray(ring)[idx], sin_el.astype(np.float32))
+              if ring is not None else None)
+    if ranked is not None:
+        rank, count = ranked
+        beam = (count - 1 - rank).astype(np.int64)  # 0 = top beam, as a range image's rows
     else:
-        p = np.asarray(xyz[idx], dtype=np.float64)
-        el = np.degrees(np.arcsin(np.clip(p[:, 2] / np.linalg.norm(p, axis=1), -1.0, 1.0)))
-        rows, count = beam_rows(el.astype(np.float32))
+        rows, count = beam_rows(np.degrees(np.arcsin(sin_el)).astype(np.float32))
         beam = rows.astype(np.int64)
     if count < 2 * factor:
         return None
     keep = beam % factor == 0
     return idx[keep], beam[keep] // factor
+
+
+def coarse_beam_scan(
+    scan: Scan, valid: npt.NDArray[np.bool_], ring: npt.ArrayLike | None, factor: int,
+) -> tuple[Scan, Index, npt.NDArray[np.int64]] | None:
+    """(the unorganised scan with every ``factor``-th beam, the indices of its points in
+    ``scan``, their beams in the copy) as :func:`coarse_beam_points` finds them (a ``ring``
+    field of the scan's own is renumbered to the copy's beams), or None."""
+    beams = coarse_beam_points(scan.xyz, valid, ring, factor)
+    if beams is None:
+        return None
+    idx, beam = beams
+    return _take(scan, idx, None, ring=beam), idx, beam
 
 
 def coarse_params(params: FeatureParams, factor: int) -> FeatureParams:

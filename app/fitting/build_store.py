@@ -259,12 +259,13 @@ def _coarser_mean(validation: dict[str, Any]) -> float:
     return float(np.mean(scores)) if scores else float("nan")
 
 
+def _paper_miou(validation: dict[str, Any]) -> float:
+    return float(validation["fused_smoothed"]["paper_protocol"]["miou"])
+
+
 def keep_coarse_copies(with_copies: dict[str, Any], without: dict[str, Any]) -> bool:
     """:data:`COPIES_MAX_LOSS`'s rule on two fused validation entries of the same blocks."""
-    def paper(v: dict[str, Any]) -> float:
-        return float(v["fused_smoothed"]["paper_protocol"]["miou"])
-
-    return (paper(with_copies) >= paper(without) - COPIES_MAX_LOSS
+    return (_paper_miou(with_copies) >= _paper_miou(without) - COPIES_MAX_LOSS
             and _coarser_mean(with_copies) > _coarser_mean(without))
 
 
@@ -281,7 +282,7 @@ def _select_coarse_copies(fits: dict[str, FittedVersion], uploads: dict[str, Upl
         other = refit_fused({k: v for k, v in fit.files.items() if k != "checksums.json"},
                             up.pairs, cfg=plain, ontology=up.ontology, sources=up.sources)
         own, without = fit.report["validation"], other.report["validation"]
-        scores = {label: {"paper_protocol_miou": v["fused_smoothed"]["paper_protocol"]["miou"],
+        scores = {label: {"paper_protocol_miou": _paper_miou(v),
                           "coarser_sampling_mean_miou": round(_coarser_mean(v), 2)}
                   for label, v in (("with", own), ("without", without))}
         keep = keep_coarse_copies(own, without)

@@ -201,7 +201,7 @@ class ScanScores:
 
 
 #: The coarse copies every fold's model is also scored on (``coarser_sampling`` of the
-#: validation entry; organised scans only).
+#: validation entry).
 COARSE_SCORED: tuple[int, ...] = (2, 3)
 
 
@@ -325,12 +325,11 @@ def scan_stats(job: tuple[ScanItem, str], plan: FusedPlan) -> ScanStats | ScanFa
         return loaded
     item, digest, d = loaded
     cfg = plan.cfg
-    seg, _ = _segmenters(plan)
+    seg, base = _segmenters(plan)
     copies = [(c, groupings(c, cfg), plan.folds.masks(c.scan.xyz, item.recording))
               for c in coarse_copies(d, seg, cfg.coarse_copies)]
     masks = plan.folds.masks(d.scan.xyz, item.recording)
     stats = labelled_stats(d, groupings(d, cfg), masks, digest, plan, copies)
-    _, base = _segmenters(plan)
     if base is not None:
         assert base.classifier is not None  # from_files always loads the mode table
         # The base mode table was not fitted on these scans: its score on the pooled
@@ -359,7 +358,7 @@ def scan_scores(job: tuple[ScanItem, str], plan: FusedPlan,
     seg, _ = _segmenters(plan)
     for c in coarse_copies(d, seg, COARSE_SCORED):
         part = score_scan(c, _served(c, cfg), plan.folds.masks(c.scan.xyz, item.recording),
-                          models, plan, keys=("fused_smoothed",))
+                          models, plan, served_only=True)
         scores.scorers[f"coarse:{c.coarse}"].merge(part.scorers["fused_smoothed"])
     return scores
 
@@ -372,11 +371,11 @@ def _served(d: LabelledScan, cfg: FusedConfig) -> PointFeatures:
 
 def score_scan(d: LabelledScan, pf: PointFeatures, masks: Sequence[tuple[np.ndarray, np.ndarray]],
                models: Sequence[FusedMLPClassifier | None], plan: FusedPlan,
-               keys: tuple[str] | None = None) -> ScanScores:
+               served_only: bool = False) -> ScanScores:
     """Confusion counts of one featurised scan (served grouping ``pf``) under every fold
     model on that fold's test mask (a fold without a model, or without test points, adds
-    nothing); ``keys``: ``("fused_smoothed",)`` scores the served model only (default: also
-    unsmoothed and every threshold)."""
+    nothing); ``served_only``: the served model (smoothed) only, not also the unsmoothed one
+    and every threshold."""
     near, sk = plan.profile.near_range_m, plan.semantickitti
     scores = ScanScores({k: ProtocolScorers(near, sk) for k in score_keys()})
     for model, (_, test) in zip(models, masks, strict=True):
@@ -391,7 +390,7 @@ def score_scan(d: LabelledScan, pf: PointFeatures, masks: Sequence[tuple[np.ndar
         classes = tuple(int(c) for c in model.classes_)
         lab = smooth_labels(logits, pf, classes, plan.cfg.smoothing)[idx]
         scores.scorers["fused_smoothed"].add(gt, lab, rng, None, truth)
-        if keys is not None:
+        if served_only:
             continue
         raw = smooth_labels(logits, pf, classes, SmoothingParams(0))[idx]
         scores.scorers["fused"].add(gt, raw, rng, None, truth)

@@ -21,7 +21,7 @@ import numpy.typing as npt
 
 from app.datasets import semantickitti
 from app.errors import InvalidParameter
-from app.fitting.augment import coarse_beam_points, coarse_params, coarse_scan
+from app.fitting.augment import coarse_beam_scan, coarse_params, coarse_scan
 from app.fitting.fused_train import FusedConfig, FusedMLPClassifier, training_rows
 from app.fitting.protocols import check_rellis_ids
 from app.fitting.validation import azimuth_sector_folds
@@ -77,14 +77,10 @@ def coarse_copies(d: LabelledScan, seg: Segmenter, factors: Sequence[int]) -> li
                 continue
             scan, idx = copy
         else:
-            beams = coarse_beam_points(d.scan.xyz, f.valid, f.ring, k)
+            beams = coarse_beam_scan(d.scan, f.valid, f.ring, k)
             if beams is None:
                 continue
-            idx, ring = beams
-            extra = {name: np.asarray(v)[idx] for name, v in d.scan.extra.items()}
-            if "ring" in extra:
-                extra["ring"] = ring
-            scan = Scan(d.scan.xyz[idx], d.scan.intensity[idx], None, extra)
+            scan, idx, ring = beams
         feats = seg.features(scan, intensity_scale=f.intensity_scale)
         if f.ring is not None:
             # Rings recovered from the scan's order do not survive the cut (a copy has half
