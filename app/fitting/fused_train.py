@@ -69,10 +69,10 @@ class FusedConfig:
     min_class_rows: classes with fewer training rows are not learned (their rows dropped).
     features, params: the feature columns and their parameters. smoothing: applied after the
         model when serving.
-    coarse_copies: also train on each organised scan as a sensor with k times coarser
-        angular sampling sees it, for every factor k here (every k-th beam, k times wider
-        cells: its objects as at k times their range; :mod:`app.fitting.augment`). No effect on
-        unorganised scans; copies are never scored.
+    coarse_copies: also train on each scan as a sensor with k times coarser angular
+        sampling sees it, for every factor k here (every k-th beam, k times wider cells: its
+        objects as at k times their range; :mod:`app.fitting.augment`). Copies are training
+        data; their held-out parts are scored only in the ``coarser_sampling`` protocol.
     """
 
     hidden: tuple[int, ...] = (32,)
