@@ -37,10 +37,10 @@ from app.pipeline.features import (
     FeatureParams,
     Physics,
     PointFeatures,
-    StaggerCache,
     check_feature_names,
     compute_features,
 )
+from app.pipeline.geometry import StaggerCache
 from app.pipeline.kernels import features as kern
 from app.pipeline.scratch import scratch
 from app.scan import Grid

@@ -19,7 +19,6 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from app.pipeline import features as F
 from app.pipeline.alpha import GeometricAlpha
 from app.pipeline.features import (
     DEFAULT_FEATURES,
@@ -27,13 +26,15 @@ from app.pipeline.features import (
     PROJECTION_PHASES,
     FeatureParams,
     PointFeatures,
-    StaggerCache,
     beam_rows,
     column_stride,
     compute_features,
     phases,
 )
+from app.pipeline.features import compute as FC
+from app.pipeline.features import neighbourhoods as FN
 from app.pipeline.fused import SmoothingParams, best_class, smooth_labels
+from app.pipeline.geometry import StaggerCache
 from app.pipeline.segmenter import ScanFeatures, Segmenter
 from app.profiles import builtin_profiles
 from app.scan import Grid, Scan
@@ -60,7 +61,7 @@ class RefImage:
         shifts: np.ndarray, phase: int = 0,
     ) -> None:
         stride = column_stride(grid.cols, params.target_cols)
-        self.lay: Any = F._image_layout(
+        self.lay: Any = FN._image_layout(
             grid, tuple(int(v) for v in shifts), stride, params.half_rows,
             max(params.half_cols, 2), phase,
         )
@@ -187,7 +188,7 @@ class RefProjected(RefImage):
         cell = (rows + pr) * wp + pc + cols
         cell_of = np.full(n, -1, dtype=np.intp)
         cell_of[use] = cell
-        lay = F._ProjectedLayout(h, wr, pr, pc, cell_of)
+        lay = FN._ProjectedLayout(h, wr, pr, pc, cell_of)
         cells = np.full(lay.total, n, dtype=np.intp)
         cells[cell] = use
         cells[lay.pad] = cells[lay.canon[lay.pad]]
@@ -204,7 +205,7 @@ def ref_neighbourhood(
         return RefImage(grid, rng, valid, params, shifts, phase)
     if params.unorganised == "projection":
         return RefProjected(xyz, rng, valid, params, phase)
-    return F.PointNeighbourhood(xyz, rng, valid, params)  # not replaced by a kernel
+    return FN.PointNeighbourhood(xyz, rng, valid, params)  # not replaced by a kernel
 
 
 def ref_grid_xy(x: F32, y: F32, cell: float, extent: float) -> tuple[Index, Index, int]:
@@ -314,7 +315,7 @@ def ref_compute_features(
     if "sqrt_range" in cols:
         np.sqrt(r, out=cols["sqrt_range"])
 
-    if want & set(F._GROUND):
+    if want & set(FC.GROUND_FEATURES):
         e = params.ground_extent_m
         ix, iy, side_f = ref_grid_xy(px, py, params.fine_cell_m, e)
         kf, lo_f, hi_f = ref_cell_extremes(ix, iy, side_f, z)
@@ -335,13 +336,13 @@ def ref_compute_features(
             g0 = np.float32(ref_sensor_ground(lo_c, side, params.coarse_cell_m, e))
             np.subtract(z, g0, out=cols["height_above_sensor_ground"])
 
-    if any(nm.startswith("win_") or nm in F._SHAPE for nm in names):
+    if any(nm.startswith("win_") or nm in FC.SHAPE_FEATURES for nm in names):
         chans = [np.ones(m, np.float32), log_irr, log_irr * log_irr, z, z * z]
         if "win_range_std" in want:
             chans += [r, r * r]
         if "win_normal_coherence" in want:
             chans += [nx * nok, ny * nok, nz * nok, nok]
-        if want & set(F._SHAPE):
+        if want & set(FC.SHAPE_FEATURES):
             chans += [px, py, px * px, px * py, px * z, py * py, py * z]
         ext = np.zeros((len(chans), m + 1), dtype=np.float32)
         for i, ch in enumerate(chans):
@@ -377,10 +378,10 @@ def ref_compute_features(
                 s[k] * s[k] + s[k + 1] * s[k + 1] + s[k + 2] * s[k + 2]
             ) / nn
             k += 4
-        if want & set(F._SHAPE):
+        if want & set(FC.SHAPE_FEATURES):
             mom = np.stack([s[k], s[k + 1], s[3], s[k + 2], s[k + 3], s[k + 4], s[k + 5],
                             s[k + 6], s[4]])
-            lin, pla, sca = F._eigen_shape(mom, inv, cnt >= 3)
+            lin, pla, sca = FC._eigen_shape(mom, inv, cnt >= 3)
             for name, v in (("linearity", lin), ("planarity", pla), ("scattering", sca)):
                 if name in cols:
                     cols[name][...] = v
@@ -627,7 +628,7 @@ def test_projection_beam_search_is_numpy_searchsorted() -> None:
     use = np.arange(3, n, dtype=np.intp)
     wr, pr, pc = 64, 2, 2
     h = bounds.size + 1
-    lay = F._ProjectedLayout(h, wr, pr, pc, np.empty(n, np.intp))
+    lay = FN._ProjectedLayout(h, wr, pr, pc, np.empty(n, np.intp))
     az = np.linspace(-np.pi, np.pi, u, endpoint=False).astype(np.float32)
     r_ext = np.arange(1, n + 2, dtype=np.float32)
     r_ext[n] = 0

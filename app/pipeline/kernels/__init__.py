@@ -7,3 +7,11 @@ members), ``checks`` (the range-image plausibility statistics) and ``features`` 
 classifier's features and neighbourhood smoothing, :mod:`app.pipeline.features` and
 :mod:`app.pipeline.fused`).
 """
+
+import numpy as np
+import numpy.typing as npt
+
+
+def as_u8(mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.uint8]:
+    """A bool array as contiguous uint8 (the kernels' bool memoryviews)."""
+    return np.ascontiguousarray(mask, dtype=np.bool_).view(np.uint8)

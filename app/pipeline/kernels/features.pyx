@@ -2,7 +2,7 @@
 """Per-cell loops of the fused classifier's features and smoothing (app.pipeline.features,
 app.pipeline.fused) in one pass each.
 
-Layout (see ``app.pipeline.features._ImageLayout``): a padded range image flattened into 1-D
+Layout (see ``app.pipeline.features.neighbourhoods._ImageLayout``): a padded range image flattened into 1-D
 cells (``wp`` cells per padded row); the neighbour (dr, dc) of cell k is cell
 ``k + dr * wp + dc``. ``rc`` (total,) is each cell's range (0 for an empty or padding-row
 cell); a neighbour passes the depth gate of cell k when ``rc[k] * lo_f < rc_nb < rc[k] * hi_f``.
