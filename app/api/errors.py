@@ -15,6 +15,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from app.api.metrics import count_error
 from app.errors import LidarSegError, Overloaded, Unauthorized, http_status
@@ -104,6 +105,16 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     return error_response(exc.status_code, message, dict(exc.headers or {}))
 
 
+async def _client_gone(request: Request, exc: Exception) -> JSONResponse:
+    # The client closed the connection (or broke the chunked framing, which uvicorn reports the
+    # same way) before its body was complete: its mistake, not ours, so a 400 that it will
+    # never read, counted and logged as such, with no traceback.
+    count_error("client_disconnect")
+    log.info("request %s: the client left before sending its whole body", _request_id(request))
+    return error_response(400, "the connection closed before the whole body arrived; send the "
+                          "body in full (Content-Length bytes, or complete chunks)")
+
+
 async def _internal_error(request: Request, exc: Exception) -> JSONResponse:
     rid = _request_id(request)
     # An internal error may name its kind (app.formats.DecoderFailure: "decoder_failure"): a
@@ -122,4 +133,5 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(LidarSegError, _domain_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(ClientDisconnect, _client_gone)
     app.add_exception_handler(Exception, _internal_error)

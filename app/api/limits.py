@@ -4,8 +4,9 @@ A pure ASGI middleware (no request object, no buffering): a declared ``Content-L
 limit is refused with 413 before a single body byte is read; a chunked body (no length) is
 counted as it streams through ``receive`` and aborted with 413 as soon as it passes the limit.
 Every 413 closes the connection (``Connection: close``): the rest of the body is never read.
-A ``Content-Encoding`` other than ``identity`` is refused with 415 the same way: a gzip body
-read as raw floats gave garbage labels with a 200, and decoding it would need limits of its own.
+A ``Content-Encoding`` other than ``identity``, or a ``Transfer-Encoding`` with a coding other
+than ``chunked``, is refused with 415 the same way: a gzip body read as raw floats gave garbage
+labels with a 200, and decoding it would need limits of its own.
 """
 
 from __future__ import annotations
@@ -83,12 +84,18 @@ class BodyLimitMiddleware:
         limit = self.max_body_bytes
         headers = Headers(scope=scope)
         coding = unsupported_encoding(",".join(headers.getlist("content-encoding")))
-        if coding is not None:
+        # A transfer coding before "chunked" (e.g. "gzip, chunked") is a compressed body too:
+        # the server only takes the chunks apart.
+        transfer = unsupported_encoding(",".join(
+            t for t in ",".join(headers.getlist("transfer-encoding")).split(",")
+            if t.strip().lower() != "chunked"))
+        if coding is not None or transfer is not None:
             count_error("unsupported_media_type")
+            which = "Content-Encoding" if coding is not None else "Transfer-Encoding"
             await send_json_error(
                 send, 415,
-                f"Content-Encoding {quoted(coding, 40)} is not supported; send the body "
-                "uncompressed (identity)",
+                f"{which} {quoted(coding or transfer or '', 40)} is not supported; send the "
+                "body uncompressed (identity; chunked transfer is fine)",
             )
             return
         declared = (headers.get("content-length") or "").strip()

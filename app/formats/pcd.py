@@ -25,6 +25,7 @@ from pypcd4.pypcd4 import HEADER_PATTERN, NUMPY_TYPE_TO_PCD_TYPE, PCD_TYPE_TO_NU
 
 from app.errors import BadInput, InvalidParameter
 from app.formats._common import (
+    check_no_trailing_data,
     check_point_count,
     describe_exception,
     flat_extras,
@@ -180,6 +181,7 @@ def _check_data_size(body: memoryview, offset: int, meta: MetaData) -> None:
                 f"{available} bytes of binary data follow; the file is truncated or its header "
                 "is wrong"
             )
+        check_no_trailing_data(body[offset + need:], "binary PCD", f"{meta.points} points")
     elif meta.data in _COMPRESSED:
         if available < 8:
             raise BadInput(
@@ -191,6 +193,8 @@ def _check_data_size(body: memoryview, offset: int, meta: MetaData) -> None:
                 f"the compressed PCD block claims {compressed} bytes but only {available - 8} "
                 "follow; the file is truncated"
             )
+        check_no_trailing_data(body[offset + 8 + compressed:], "compressed PCD",
+                               f"{compressed}-byte compressed block")
         if uncompressed != need:
             raise BadInput(
                 f"the compressed PCD block expands to {uncompressed} bytes but {meta.points} "

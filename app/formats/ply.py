@@ -21,6 +21,7 @@ from plyfile import PlyData, PlyElement, PlyListProperty, PlyParseError
 
 from app.errors import BadInput, InvalidParameter
 from app.formats._common import (
+    check_no_trailing_data,
     check_point_count,
     describe_exception,
     flat_extras,
@@ -126,6 +127,9 @@ def _binary_vertices(
             f"{max(available, 0)} bytes of vertex data follow; the file is truncated or its "
             "header is wrong"
         )
+    if index == len(ply.elements) - 1:
+        check_no_trailing_data(body[offset + need:], "binary PLY",
+                               f"{vertex.count} vertices")
     check_point_count(vertex.count, max_points, "the PLY vertex element")
     return np.frombuffer(body, dtype=dtype, count=vertex.count, offset=offset)
 
@@ -167,6 +171,14 @@ def _ascii_vertices(
         raise BadInput(
             f"the ascii PLY data holds {data.shape[0]} vertex lines, not the {vertex.count} "
             "its header claims (blank lines are not allowed)"
+        )
+    extra = (sum(1 for line in lines[start + vertex.count:] if line.strip())
+             if index == len(ply.elements) - 1 else 0)
+    if extra:
+        raise BadInput(
+            f"the ascii PLY data holds {extra} more lines than the {vertex.count} vertices its "
+            "header declares; the header's point count is wrong (set it to the number of "
+            "points in the file)"
         )
     return data
 

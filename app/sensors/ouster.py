@@ -31,6 +31,7 @@ import numpy.typing as npt
 
 from app.errors import InvalidParameter
 from app.scan import Grid, Scan
+from app.sensors.documents import check_nesting, parse_guard
 from app.sensors.layout import BeamLayout
 
 #: Columns per frame an Ouster lidar mode can have.
@@ -64,7 +65,8 @@ def sensor_info(metadata: str | bytes | Mapping[str, Any]) -> Any:
         InvalidParameter: not JSON, or refused by ouster-sdk (one sentence naming why).
     """
     if isinstance(metadata, Mapping):
-        text = json.dumps(metadata)
+        with parse_guard("Ouster metadata"):
+            text = json.dumps(metadata)
     elif isinstance(metadata, bytes):
         try:
             text = metadata.decode("utf-8")
@@ -72,6 +74,7 @@ def sensor_info(metadata: str | bytes | Mapping[str, Any]) -> Any:
             raise InvalidParameter("the Ouster metadata is not UTF-8 JSON text") from exc
     else:
         text = metadata
+    check_nesting(text, "Ouster metadata")
     try:
         parsed = json.loads(text)
     except json.JSONDecodeError as exc:

@@ -16,6 +16,7 @@ import numpy.typing as npt
 import yaml
 
 from app.errors import InvalidParameter
+from app.sensors.documents import check_nesting, parse_guard
 from app.sensors.layout import BeamLayout
 
 #: Laser counts of Velodyne sensors (VLP-16 / Puck, HDL-32E / VLP-32C, HDL-64E, VLS-128).
@@ -54,8 +55,10 @@ def layout_from_calibration(text: str | bytes, *, source: str = "") -> BeamLayou
             raise InvalidParameter("the Velodyne calibration is not UTF-8 text") from exc
     if len(text) > MAX_YAML_BYTES:
         raise InvalidParameter("the Velodyne calibration is larger than 1 MiB")
+    check_nesting(text, "Velodyne calibration")
     try:
-        doc = yaml.safe_load(text)
+        with parse_guard("Velodyne calibration"):
+            doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""

@@ -212,6 +212,17 @@ def test_lying_compressed_sizes() -> None:
         decode_scan(wrong_size, PCD)
 
 
+def test_data_beyond_the_declared_points_is_refused() -> None:
+    """POINTS smaller than the data: the rest of the scan would be dropped without a word."""
+    body = pcd_header(width=8) + xyzi(10).tobytes()
+    with pytest.raises(BadInput, match="binary PCD holds 32 bytes after the 8 points"):
+        decode_scan(body, PCD)
+    assert len(decode_scan(pcd_header(width=10) + xyzi(10).tobytes() + b"\n", PCD)) == 10
+    packed = pypcd4_bytes(xyzi(50), Encoding.BINARY_COMPRESSED)
+    with pytest.raises(BadInput, match="compressed PCD holds 5 bytes after the"):
+        decode_scan(packed + b"junk!", PCD)
+
+
 def test_lzf_bomb_claim() -> None:
     payload = lzf.compress(b"\0" * 160 * 1000)
     # 160 kB of zeros compress ~87:1, the best LZF can do; a claim of 256 MB from it is a lie.

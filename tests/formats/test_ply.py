@@ -226,6 +226,25 @@ def test_truncated_binary_data() -> None:
         decode_scan(body[:-1], PLY)
 
 
+def test_a_header_claiming_fewer_vertices_than_the_data_holds_is_refused() -> None:
+    """The rest of the scan would otherwise be dropped without a word (a 200 for part of it)."""
+    rows = xyzi_rows(10)
+    binary = header("binary_little_endian", ("vertex", 8, FLOAT_XYZI)) + rows.tobytes()
+    with pytest.raises(BadInput, match="holds 32 bytes after the 8 vertices its header"):
+        decode_scan(binary, PLY)
+    text = "".join(" ".join(str(v) for v in r) + "\n" for r in rows.tolist()).encode()
+    with pytest.raises(BadInput, match="holds 2 more lines than the 8 vertices"):
+        decode_scan(header("ascii", ("vertex", 8, FLOAT_XYZI)) + text, PLY)
+
+
+def test_a_final_newline_after_the_data_is_accepted() -> None:
+    rows = xyzi_rows(3)
+    binary = header("binary_little_endian", ("vertex", 3, FLOAT_XYZI)) + rows.tobytes()
+    assert len(decode_scan(binary + b"\n", PLY)) == 3
+    text = "".join(" ".join(str(v) for v in r) + "\n" for r in rows.tolist()).encode()
+    assert len(decode_scan(header("ascii", ("vertex", 3, FLOAT_XYZI)) + text + b"\n\n", PLY)) == 3
+
+
 def test_lying_ascii_count() -> None:
     body = header("ascii", ("vertex", 5, FLOAT_XYZI)) + b"1 2 3 4\n5 6 7 8\n"
     with pytest.raises(BadInput, match=r"claims 5 vertices.*only 2 lines"):

@@ -144,6 +144,46 @@ def test_content_encoding_and_oversized_chunked_bodies(limited_server: Server) -
     assert r.status_code == 413 and r.headers["connection"] == "close"
 
 
+def _metric_sum(server: Server, name: str, label: str) -> float:
+    """Sum of the samples of ``name`` whose labels contain ``label`` (e.g. 'status="500"')."""
+    text = httpx.get(server.url + "/metrics").text
+    return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+               if line.startswith(name + "{") and label in line)
+
+
+def test_a_transfer_coding_before_chunked_is_refused(limited_server: Server) -> None:
+    """``Transfer-Encoding: gzip, chunked`` is a compressed body: 415, as Content-Encoding."""
+    s = _connect(limited_server)
+    try:
+        s.sendall(b"POST /segment HTTP/1.1\r\nHost: x\r\nContent-Type: " + OCTET.encode()
+                  + b"\r\nTransfer-Encoding: gzip, chunked\r\n\r\n10\r\n" + b"\0" * 16
+                  + b"\r\n0\r\n\r\n")
+        assert b" 415 " in _read_status(s)
+    finally:
+        s.close()
+
+
+def test_a_client_that_leaves_mid_body_is_not_a_server_error(limited_server: Server) -> None:
+    """Content-Length 1600, 16 bytes sent, then the socket closed: counted as the client's
+    error (client_disconnect), never as a 500, and no traceback in the log."""
+    errors = "lidarseg_errors_total"
+    gone0 = _metric_sum(limited_server, errors, 'kind="client_disconnect"')
+    fives0 = _metric_sum(limited_server, "lidarseg_requests_total", 'status="500"')
+    s = _connect(limited_server)
+    s.sendall(b"POST /segment HTTP/1.1\r\nHost: x\r\nContent-Type: " + OCTET.encode()
+              + b"\r\nContent-Length: 1600\r\n\r\n" + b"\0" * 16)
+    time.sleep(0.3)
+    s.close()
+    deadline = time.monotonic() + 10
+    while (_metric_sum(limited_server, errors, 'kind="client_disconnect"') == gone0
+           and time.monotonic() < deadline):
+        time.sleep(0.05)
+    assert _metric_sum(limited_server, errors, 'kind="client_disconnect"') == gone0 + 1
+    assert _metric_sum(limited_server, "lidarseg_requests_total", 'status="500"') == fives0
+    log = limited_server.log.read_text(errors="replace")
+    assert "ClientDisconnect" not in log and "Exception in ASGI application" not in log
+
+
 def test_sigterm_ends_the_worker_during_a_scan(e2e_store_template: tuple[Path, bool],
                                                tmp_path: Path, sim: SimulatedScan) -> None:
     env = {"LIDARSEG_GRACEFUL_SHUTDOWN_S": "2", "LIDARSEG_PIPELINE_SLOTS": "1"}

@@ -106,7 +106,11 @@ def test_os1_128_registered_over_http_then_its_pcap(capsys: pytest.CaptureFixtur
         resp = client.post("/profiles", json=bad, headers=auth)
         assert resp.status_code == 422 and set(resp.json()) == {"error"}
         resp = client.post("/profiles", content=b'{"name": "x", "from', headers=auth)
-        assert resp.status_code == 400
+        assert resp.status_code == 400 and "not valid JSON" in resp.json()["error"]
+        deep = (b'{"name": "deep", "from": "ouster-os1-64", "ouster_metadata": {"a": '
+                + b"[" * 2000 + b"]" * 2000 + b"}}")  # a RecursionError in json: once a 500
+        resp = client.post("/profiles", content=deep, headers=auth)
+        assert resp.status_code == 422 and "nests more than" in resp.json()["error"]
         assert _digest(store) == before
         assert client.get("/profiles/os1-128-lab").json()["active"] == 1
     code, out, err = _run(capsys, "segment", str(REC / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"),

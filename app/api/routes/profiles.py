@@ -26,6 +26,7 @@ from app.api.routes.calibrate import Q_PARTS, form_sets, read_form
 from app.api.routes.segment import media_type_of
 from app.api.schemas import ActivateResult, ProfileList, error_responses, multipart_request_body
 from app.errors import BadInput, InvalidParameter, PayloadTooLarge
+from app.sensors.documents import check_nesting
 from app.service import LidarSegService
 from app.store import parse_version
 
@@ -73,11 +74,16 @@ async def _registration(request: Request) -> dict[str, Any]:
 
 def _registration_doc(body: bytes) -> dict[str, Any]:
     """The registration object of a JSON body (the request's, or its ``metadata`` part)."""
+    check_nesting(body, "registration body")
     try:
         doc = json.loads(body)
     except (ValueError, UnicodeDecodeError) as exc:
-        raise BadInput("the body must be a JSON object {\"name\", \"from\", "
-                       "\"ouster_metadata\" | \"velodyne_calibration\"}") from exc
+        # json's own reason (e.g. "Expecting value: line 1 column 1", or an integer too long
+        # to convert), then what the body must be.
+        reason = exc.msg if isinstance(exc, json.JSONDecodeError) else str(exc).split(";")[0]
+        raise BadInput(f"the body is not valid JSON ({reason[:120]}); it must be a JSON object "
+                       "{\"name\", \"from\", \"ouster_metadata\" | \"velodyne_calibration\"}"
+                       ) from exc
     if not isinstance(doc, dict):
         raise InvalidParameter("the body must be a JSON object with name, from and "
                                "ouster_metadata or velodyne_calibration")

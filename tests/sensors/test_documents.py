@@ -1,0 +1,45 @@
+"""Uploaded sensor documents that nest too deep are refused in one sentence, not a 500."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from app.errors import InvalidParameter
+from app.sensors.documents import MAX_NESTING, nesting_depth
+from app.sensors.ouster import layout_from_metadata
+from app.sensors.velodyne import layout_from_calibration
+
+
+def test_nesting_depth_counts_brackets() -> None:
+    assert nesting_depth("") == 0
+    assert nesting_depth(b'{"a": [1, {"b": [2]}]}') == 4
+    assert nesting_depth("]]]") == 0
+
+
+def _deep_mapping(levels: int) -> dict[str, Any]:
+    root: dict[str, Any] = {}
+    node = root
+    for _ in range(levels):
+        node["a"] = {}
+        node = node["a"]
+    return root
+
+
+@pytest.mark.parametrize("metadata", [
+    '{"a": ' + "[" * 2000 + "]" * 2000 + "}",
+    _deep_mapping(3000),  # past the recursion limit of json.dumps
+], ids=["text", "mapping"])
+def test_deeply_nested_ouster_metadata(metadata: Any) -> None:
+    with pytest.raises(InvalidParameter, match=f"nests more than {MAX_NESTING} levels"):
+        layout_from_metadata(metadata)
+
+
+@pytest.mark.parametrize("text", [
+    "lasers: " + "[" * 5000 + "]" * 5000,
+    "lasers:\n" + "- " * 3000 + "1\n",  # block sequences: no brackets, PyYAML recursion
+], ids=["flow", "block"])
+def test_deeply_nested_velodyne_calibration(text: str) -> None:
+    with pytest.raises(InvalidParameter, match=f"nests more than {MAX_NESTING} levels"):
+        layout_from_calibration(text)
