@@ -62,20 +62,23 @@ def freeze_heap() -> None:
     OS1-64 requests and took ~130 ms (measured: 0.45 ms of worker CPU per request, and a
     130 ms stall for whichever requests were in flight). Frozen objects are still freed by
     reference counting; only cycles among them would never be collected, hence the
-    ``collect`` first and :func:`refreeze_heap` after a reload.
+    ``collect`` first; :func:`refreeze_heap` after a reload.
     """
     gc.collect()
     gc.freeze()
 
 
 def refreeze_heap() -> None:
-    """:func:`freeze_heap` again after the serving versions changed, so that the new version's
-    objects are out of the collector's reach too, and any cycles among a replaced version's
-    frozen objects are collected (measured: there are none; a replaced version is freed by
-    reference counting). One full collection (~130 ms of the event loop) per version change,
-    where unfrozen one ran every few hundred requests."""
-    gc.unfreeze()
-    freeze_heap()
+    """Freeze the heap again after the serving versions changed, so that the new version's
+    objects are out of the collector's reach too.
+
+    Only the young generations are collected first (microseconds), not the whole heap: an
+    unfreeze and full collection per version change held the event loop 118-290 ms
+    (session 7's audit: /healthz waited that long at each activation or new profile). A
+    replaced version's frozen objects are freed by reference counting (measured: they hold no
+    cycles), so nothing that a full collection would find is kept."""
+    gc.collect(1)
+    gc.freeze()
 
 
 async def _reload_loop(service: LidarSegService, interval_s: float, freeze: bool) -> None:

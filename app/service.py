@@ -6,9 +6,9 @@ nothing here knows about FastAPI.
 
 from __future__ import annotations
 
-import functools
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -62,6 +62,50 @@ def intensity_limit(profile: SensorProfile, intensity_scale: float | None) -> fl
     if intensity_scale is not None and np.isfinite(intensity_scale) and intensity_scale > 0:
         return profile.max_raw_intensity / float(intensity_scale)
     return profile.max_raw_intensity
+
+
+RefitKind = Literal["modes", "fused", "q"]
+
+
+@dataclass(frozen=True)
+class RefitBases:
+    """The files a refit starts from: the profile's serving version, and for Q(r) its
+    reference sensor's (plain bytes: a refit may run in another process)."""
+
+    base: dict[str, bytes]
+    reference: dict[str, bytes] | None = None
+
+
+def fit_refit(
+    kind: RefitKind, bases: RefitBases, sets: Sequence[tuple[Any, ...]], *,
+    ontology: str = "rellis", items: Sequence[ScanItem] = (), mapper: ScanMapper | None = None,
+    cache: FitCache | None = None, skip_bad: bool = False, progress: Progress[Any] | None = None,
+) -> FittedVersion:
+    """The CPU-heavy half of a refit (nothing published; no service state, so it can run in
+    a child process): ``modes`` / ``fused`` from (scan, labels) pairs in ``ontology`` and/or
+    scan files ``items`` (streamed, see :meth:`LidarSegService.calibrate_fused`), ``q`` from
+    (ouster scan, labels, velodyne scan, labels) sets. Intensities no sensor can return are
+    masked first, with each scan's own profile's limit."""
+    limit = SensorProfile.model_validate_json(bases.base[PROFILE_FILE]).max_raw_intensity
+    if kind == "q":
+        if not sets:
+            raise InvalidParameter(
+                "upload at least one set of ouster_scan, ouster_labels, velodyne_scan, "
+                "velodyne_labels parts"
+            )
+        assert bases.reference is not None, "a Q(r) refit needs the reference sensor's files"
+        ref_limit = SensorProfile.model_validate_json(
+            bases.reference[PROFILE_FILE]).max_raw_intensity
+        quads = [(mask_impossible_intensity(os_scan, ref_limit), os_labels,
+                  mask_impossible_intensity(vel_scan, limit), vel_labels)
+                 for os_scan, os_labels, vel_scan, vel_labels in sets]
+        return refit_q(bases.base, bases.reference, quads)
+    if not sets and not items:
+        raise InvalidParameter("upload at least one pair of 'scan' and 'labels' parts")
+    pairs = [(mask_impossible_intensity(scan, limit), labels) for scan, labels in sets]
+    refit = refit_modes if kind == "modes" else refit_fused
+    return refit(bases.base, pairs, ontology=ontology, items=items, mapper=mapper, cache=cache,
+                 skip_bad=skip_bad, progress=progress)
 
 
 class LidarSegService:
@@ -192,6 +236,47 @@ class LidarSegService:
             self.registry.refresh()
         return version
 
+    def refit_bases(self, kind: RefitKind, sensor: str) -> RefitBases:
+        """The version files a ``kind`` refit of ``sensor`` starts from (the serving version,
+        and for Q(r) the reference sensor's too); NotFound / InvalidParameter when there is
+        none or the kind does not apply. Quick: call it before accepting uploads' work."""
+        base = self._base_files(sensor)
+        if kind != "q":
+            return RefitBases(base)
+        profile = SensorProfile.model_validate_json(base[PROFILE_FILE])
+        if profile.reference_profile is None:
+            raise InvalidParameter(
+                f"profile {sensor!r} is a reference sensor; Q(r) is fitted for sensors that map "
+                "onto it (e.g. velodyne-vlp32c)"
+            )
+        return RefitBases(base, self._base_files(profile.reference_profile))
+
+    def publish_refit(
+        self, kind: RefitKind, sensor: str, fitted: FittedVersion, *, activate: bool,
+        items: Sequence[ScanItem] = (),
+    ) -> dict[str, Any]:
+        """Publish a fitted version of ``sensor`` (see :func:`fit_refit`); the answer of a
+        refit: the new version and what was fitted, with its report."""
+        version = self._publish(sensor, fitted, activate)
+        head = {"sensor": sensor, "version": version, "active": activate}
+        if kind == "modes":
+            return {**head, "modes": fitted.summary["modes"], **_streamed(fitted, items),
+                    "report": fitted.report}
+        if kind == "fused":
+            return {**head, "classifier": fitted.summary["classifier"],
+                    "validation": fitted.summary.get("validation"), **_streamed(fitted, items),
+                    "report": fitted.report}
+        return {**head, "coefficients": fitted.summary["coefficients"],
+                "domain": fitted.summary["domain"], "report": fitted.report}
+
+    def _calibrate(
+        self, kind: RefitKind, sensor: str, sets: Sequence[tuple[Any, ...]], activate: bool,
+        **fit: Any,
+    ) -> dict[str, Any]:
+        fitted = fit_refit(kind, self.refit_bases(kind, sensor), sets, **fit)
+        return self.publish_refit(kind, sensor, fitted, activate=activate,
+                                  items=fit.get("items", ()))
+
     def calibrate_modes(
         self, sensor: str, pairs: list[tuple[Scan, Labels]], *, activate: bool,
         ontology: str = "rellis", items: Sequence[ScanItem] = (),
@@ -201,18 +286,8 @@ class LidarSegService:
         """Refit ``sensor``'s mode table from labelled scans (ids in ``ontology``:
         ``"rellis"`` or ``"semantickitti"``): uploaded ``pairs`` and/or scan files ``items``,
         streamed scan by scan like :meth:`calibrate_fused`; publish a new version."""
-        refit = functools.partial(refit_modes, ontology=ontology, items=items, mapper=mapper,
-                                  cache=cache, skip_bad=skip_bad, progress=progress)
-        fitted, version = self._refit_from_pairs(sensor, pairs, refit, activate,
-                                                 allow_empty=bool(items))
-        return {
-            "sensor": sensor,
-            "version": version,
-            "active": activate,
-            "modes": fitted.summary["modes"],
-            **_streamed(fitted, items),
-            "report": fitted.report,
-        }
+        return self._calibrate("modes", sensor, pairs, activate, ontology=ontology, items=items,
+                               mapper=mapper, cache=cache, skip_bad=skip_bad, progress=progress)
 
     def calibrate_fused(
         self, sensor: str, pairs: list[tuple[Scan, Labels]], *, activate: bool,
@@ -228,69 +303,14 @@ class LidarSegService:
         The profile then selects whichever classifier (fused or mode table) validates better
         on held-out parts of the scans; the answer says which.
         """
-        refit = functools.partial(refit_fused, ontology=ontology, items=items, mapper=mapper,
-                                  cache=cache, skip_bad=skip_bad, progress=progress)
-        fitted, version = self._refit_from_pairs(sensor, pairs, refit, activate,
-                                                 allow_empty=bool(items))
-        return {
-            "sensor": sensor,
-            "version": version,
-            "active": activate,
-            "classifier": fitted.summary["classifier"],
-            "validation": fitted.summary.get("validation"),
-            **_streamed(fitted, items),
-            "report": fitted.report,
-        }
-
-    def _refit_from_pairs(
-        self,
-        sensor: str,
-        pairs: list[tuple[Scan, Labels]],
-        refit: Callable[[dict[str, bytes], list[tuple[Scan, Labels]]], FittedVersion],
-        activate: bool,
-        allow_empty: bool = False,
-    ) -> tuple[FittedVersion, int]:
-        if not pairs and not allow_empty:
-            raise InvalidParameter("upload at least one pair of 'scan' and 'labels' parts")
-        base = self._base_files(sensor)
-        limit = SensorProfile.model_validate_json(base[PROFILE_FILE]).max_raw_intensity
-        pairs = [(mask_impossible_intensity(scan, limit), labels) for scan, labels in pairs]
-        fitted = refit(base, pairs)
-        return fitted, self._publish(sensor, fitted, activate)
+        return self._calibrate("fused", sensor, pairs, activate, ontology=ontology, items=items,
+                               mapper=mapper, cache=cache, skip_bad=skip_bad, progress=progress)
 
     def calibrate_q(
         self, sensor: str, sets: list[tuple[Scan, Labels, Scan, Labels]], *, activate: bool
     ) -> dict[str, Any]:
         """Refit ``sensor``'s Q(r) from paired labelled Ouster/Velodyne scans."""
-        if not sets:
-            raise InvalidParameter(
-                "upload at least one set of ouster_scan, ouster_labels, velodyne_scan, "
-                "velodyne_labels parts"
-            )
-        base = self._base_files(sensor)
-        profile = SensorProfile.model_validate_json(base[PROFILE_FILE])
-        if profile.reference_profile is None:
-            raise InvalidParameter(
-                f"profile {sensor!r} is a reference sensor; Q(r) is fitted for sensors that map "
-                "onto it (e.g. velodyne-vlp32c)"
-            )
-        reference = self._base_files(profile.reference_profile)
-        ref_limit = SensorProfile.model_validate_json(reference[PROFILE_FILE]).max_raw_intensity
-        sets = [
-            (mask_impossible_intensity(os_scan, ref_limit), os_labels,
-             mask_impossible_intensity(vel_scan, profile.max_raw_intensity), vel_labels)
-            for os_scan, os_labels, vel_scan, vel_labels in sets
-        ]
-        fitted = refit_q(base, reference, sets)
-        version = self._publish(sensor, fitted, activate)
-        return {
-            "sensor": sensor,
-            "version": version,
-            "active": activate,
-            "coefficients": fitted.summary["coefficients"],
-            "domain": fitted.summary["domain"],
-            "report": fitted.report,
-        }
+        return self._calibrate("q", sensor, sets, activate)
 
     def activate(self, name: str, version: int) -> dict[str, Any]:
         """Make ``version`` of ``name`` active (rollback); refused if it does not load."""

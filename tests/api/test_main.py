@@ -108,17 +108,19 @@ class _Node:
     other: _Node | None = None
 
 
-def test_refreezing_collects_the_cycles_that_were_frozen(unfreezes: None) -> None:
-    """A replaced profile's objects were frozen with the rest: the next freeze frees them."""
+def test_refreezing_freezes_the_new_objects_and_collects_young_cycles(unfreezes: None) -> None:
+    """After a reload the new version's objects join the frozen heap; cyclic garbage made
+    since the last freeze is collected first, not frozen for ever."""
+    freeze_heap()
+    frozen = gc.get_freeze_count()
+    new_objects = [_Node() for _ in range(1000)]
     node = _Node()
     node.other = node  # a cycle: only the collector frees it
     gone = weakref.ref(node)
-    freeze_heap()
     del node
-    gc.collect()
-    assert gone() is not None  # frozen: out of the collector's reach
     refreeze_heap()
     assert gone() is None
+    assert gc.get_freeze_count() >= frozen + len(new_objects)
 
 
 def test_app_factory_reads_the_environment(store_dir: Path, monkeypatch: pytest.MonkeyPatch,

@@ -8,21 +8,22 @@ run in the threadpool: a refit takes seconds and ``/segment`` must keep answerin
 
 from __future__ import annotations
 
+import functools
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import PurePosixPath
 from typing import Annotated, Any, Literal
 
-import numpy as np
 from fastapi import APIRouter, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import FormData, UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 
-from app.api import SafeJSONResponse
+from app.api import SafeJSONResponse, refits
 from app.api.deps import AdminDep, ServiceDep
 from app.api.limits import describe_bytes
 from app.api.metrics import show_profiles
+from app.api.refits import RawPart, RefitJob, decode_sets
 from app.api.routes.segment import OCTET, media_type_of
 from app.api.schemas import (
     FusedRefit,
@@ -34,7 +35,6 @@ from app.api.schemas import (
 from app.errors import (
     BadInput,
     InvalidParameter,
-    LidarSegError,
     NotFound,
     PayloadTooLarge,
     StoreWriteError,
@@ -44,13 +44,10 @@ from app.formats import (
     EXTENSIONS,
     MEDIA_TYPE_ALIASES,
     MEDIA_TYPES,
-    decode_labels,
-    decode_scan,
     media_type_for_format,
 )
 from app.formats._common import as_clause, quoted
-from app.scan import Scan
-from app.service import LidarSegService
+from app.service import LidarSegService, RefitKind
 
 router = APIRouter(prefix="/calibrate", tags=["admin"], dependencies=[AdminDep])
 
@@ -161,65 +158,59 @@ def collect_sets(form: FormData, names: Sequence[str]) -> list[list[UploadFile]]
     return [[columns[name][i] for name in names] for i in range(n_sets)]
 
 
-def _with_context(exc: LidarSegError, where: str) -> LidarSegError:
-    """The same kind of error, its message prefixed with which upload part caused it."""
-    return type(exc)(f"{where}: {exc}")
-
-
-def decode_sets(
-    raw: list[list[tuple[UploadFile, str | None, bytes]]], names: Sequence[str], max_points: int
-) -> list[tuple[Any, ...]]:
-    """Decode each set's (scan, labels, ...) parts; labels are checked against their scan.
-
-    ``raw`` holds, per set, (upload, scan media type or None for a labels part, bytes).
-    Returns per set alternating Scan and (N,) uint32 label arrays, in ``names`` order.
-    """
-    sets: list[tuple[Any, ...]] = []
-    for i, parts in enumerate(raw, start=1):
-        decoded: list[Scan | np.ndarray] = []
-        scan: Scan | None = None
-        for name, (upload, media, data) in zip(names, parts, strict=True):
-            where = f"set {i}, part {name!r} ({_display_name(upload)})"
-            try:
-                if media is not None:
-                    scan = decode_scan(data, media, max_points=max_points)
-                    decoded.append(scan)
-                else:
-                    n = len(scan) if scan is not None else None
-                    decoded.append(decode_labels(data, n_points=n))
-            except LidarSegError as exc:
-                raise _with_context(exc, where) from exc
-        sets.append(tuple(decoded))
-    return sets
-
-
-async def _read_sets(
+async def _read_raw(
     request: Request, service: LidarSegService, sensor: str, names: Sequence[str]
-) -> list[tuple[Any, ...]]:
-    settings = service.settings
+) -> list[list[RawPart]]:
+    """The uploaded parts of ``names`` sets, not decoded (404 first for an unknown profile)."""
     if not service.store.has_profile(sensor):
         # Fail before accepting megabytes of uploads for a profile that does not exist.
         raise NotFound(
             f"unknown sensor profile {quoted(sensor)}; see GET /profiles for the list"
         )
-    form = await read_form(request, settings.max_part_bytes)
+    form = await read_form(request, service.settings.max_part_bytes)
     try:
-        return await form_sets(form, names, settings.max_points)
+        return await form_parts(form, names)
     finally:
         await form.close()  # closes (and so deletes) the spooled temporary files
 
 
-async def form_sets(form: FormData, names: Sequence[str], max_points: int) -> list[tuple[Any, ...]]:
-    """The decoded sets of ``names`` parts of a parsed form (see :func:`decode_sets`); the
-    caller closes the form. Decoding runs in the threadpool."""
+async def form_parts(form: FormData, names: Sequence[str]) -> list[list[RawPart]]:
+    """Per set, the (name for messages, scan media type or None, bytes) of each of ``names``
+    parts of a parsed form; the caller closes the form."""
     raw = []
     for parts in collect_sets(form, names):
-        row = []
+        row: list[RawPart] = []
         for name, upload in zip(names, parts, strict=True):
             media = part_media_type(upload) if name.endswith("scan") else None
-            row.append((upload, media, await upload.read()))
+            row.append((_display_name(upload), media, await upload.read()))
         raw.append(row)
+    return raw
+
+
+async def form_sets(form: FormData, names: Sequence[str], max_points: int) -> list[tuple[Any, ...]]:
+    """The decoded sets of ``names`` parts of a parsed form (see
+    :func:`app.api.refits.decode_sets`); the caller closes the form. Decoding runs in the
+    threadpool."""
+    raw = await form_parts(form, names)
     return await run_in_threadpool(decode_sets, raw, names, max_points)
+
+
+async def _refit(
+    request: Request, service: LidarSegService, kind: RefitKind, sensor: str, activate: bool,
+    ontology: str = "rellis",
+) -> SafeJSONResponse:
+    """Read the uploads, decode and fit them in a child process (:mod:`app.api.refits`),
+    publish the new version, answer 201."""
+    names = Q_PARTS if kind == "q" else MODE_PARTS
+    raw = await _read_raw(request, service, sensor, names)
+    bases = await run_in_threadpool(service.refit_bases, kind, sensor)
+    job = RefitJob(kind, bases, raw, names, service.settings.max_points, ontology,
+                   str(getattr(request.state, "request_id", "") or ""))
+    fitted = await refits.refit(service.settings, job)
+    body = await run_in_threadpool(
+        functools.partial(service.publish_refit, kind, sensor, fitted, activate=activate))
+    _after_publish(service)
+    return SafeJSONResponse(body, status_code=201)
 
 
 def _after_publish(service: LidarSegService) -> None:
@@ -237,18 +228,6 @@ OntologyQuery = Annotated[
 ]
 
 
-async def _refit_pairs(
-    request: Request, service: LidarSegService, sensor: str, activate: bool,
-    refit: Callable[..., dict[str, Any]], ontology: str = "rellis",
-) -> SafeJSONResponse:
-    """Read (scan, labels) pairs, run ``refit`` off the event loop, answer 201."""
-    sets = await _read_sets(request, service, sensor, MODE_PARTS)
-    pairs = [(s[0], s[1]) for s in sets]
-    body = await run_in_threadpool(refit, sensor, pairs, activate=activate, ontology=ontology)
-    _after_publish(service)
-    return SafeJSONResponse(body, status_code=201)
-
-
 #: What a refit can answer besides 201.
 REFIT_ERRORS = error_responses(400, 401, 403, 404, 409, 415, 422, 503, 507)
 
@@ -261,8 +240,7 @@ async def calibrate_modes(
     request: Request, service: ServiceDep, sensor: SensorQuery, activate: ActivateQuery = False,
     ontology: OntologyQuery = "rellis",
 ) -> SafeJSONResponse:
-    return await _refit_pairs(request, service, sensor, activate, service.calibrate_modes,
-                              ontology)
+    return await _refit(request, service, "modes", sensor, activate, ontology)
 
 
 @router.post("/fused", status_code=201, response_class=SafeJSONResponse,
@@ -273,8 +251,7 @@ async def calibrate_fused(
     request: Request, service: ServiceDep, sensor: SensorQuery, activate: ActivateQuery = False,
     ontology: OntologyQuery = "rellis",
 ) -> SafeJSONResponse:
-    return await _refit_pairs(request, service, sensor, activate, service.calibrate_fused,
-                              ontology)
+    return await _refit(request, service, "fused", sensor, activate, ontology)
 
 
 @router.post("/q", status_code=201, response_class=SafeJSONResponse,
@@ -284,8 +261,4 @@ async def calibrate_fused(
 async def calibrate_q(
     request: Request, service: ServiceDep, sensor: SensorQuery, activate: ActivateQuery = False
 ) -> SafeJSONResponse:
-    sets = await _read_sets(request, service, sensor, Q_PARTS)
-    quads = [(s[0], s[1], s[2], s[3]) for s in sets]
-    body = await run_in_threadpool(service.calibrate_q, sensor, quads, activate=activate)
-    _after_publish(service)
-    return SafeJSONResponse(body, status_code=201)
+    return await _refit(request, service, "q", sensor, activate)

@@ -1,0 +1,90 @@
+"""/calibrate refits against a real server process: the fit runs in a child process of its
+own (app.api.refits), so the worker's event loop keeps answering, and a bad upload found there
+still comes back as the same one-sentence 4xx."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import psutil
+import pytest
+
+from tests.api.helpers import OUSTER, TOKEN, kitti_bytes
+from tests.hostile.helpers import OCTET
+from tests.hostile.servers import HealthProbe, Server, start_limited, stop_server
+from tests.simulator import SimulatedScan
+
+pytestmark = pytest.mark.e2e
+
+ADMIN = {"Authorization": f"Bearer {TOKEN}"}
+#: /healthz must answer within this while a refit runs (generous: a loaded CI machine; before
+#: the refits moved out of the worker, a large upload kept it waiting 1.25-1.62 s).
+HEALTH_BOUND_MS = 500.0
+
+
+@pytest.fixture(scope="module")
+def refit_server(e2e_store_template: tuple[Path, bool],
+                 tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    srv = start_limited(e2e_store_template, tmp_path_factory.mktemp("refits"),
+                        {"LIDARSEG_PIPELINE_SLOTS": "1"})
+    try:
+        yield srv
+    finally:
+        stop_server(srv)
+
+
+def _pair(scan: bytes, labels: bytes) -> list[tuple[str, tuple[str, bytes, str]]]:
+    return [("scan", ("s.bin", scan, OCTET)), ("labels", ("l.label", labels, OCTET))]
+
+
+def _cpu(pid: int) -> tuple[float, float]:
+    """(CPU seconds of the worker process itself, CPU seconds of the processes its tree has
+    reaped: finished children such as a refit's)."""
+    worker = psutil.Process(pid)
+    own = worker.cpu_times()
+    reaped = 0.0
+    for p in [worker, *worker.children(recursive=True)]:
+        try:
+            t = p.cpu_times()
+        except psutil.NoSuchProcess:
+            continue
+        reaped += t.children_user + t.children_system
+    return own.user + own.system, reaped
+
+
+def _versions(server: Server) -> list[int]:
+    return list(httpx.get(f"{server.url}/profiles/{OUSTER}").json()["versions"])
+
+
+def test_a_refit_runs_outside_the_worker_and_healthz_answers(
+    refit_server: Server, sim_fit: SimulatedScan
+) -> None:
+    before = _versions(refit_server)
+    own0, reaped0 = _cpu(refit_server.proc.pid)
+    with HealthProbe(refit_server.url) as probe:
+        r = httpx.post(refit_server.url + "/calibrate/modes", params={"sensor": OUSTER},
+                       files=_pair(kitti_bytes(sim_fit.scan),
+                                   sim_fit.labels.astype("<u4").tobytes()),
+                       headers=ADMIN, timeout=300)
+    assert r.status_code == 201, r.text
+    assert _versions(refit_server) == [*before, r.json()["version"]]
+    own1, reaped1 = _cpu(refit_server.proc.pid)
+    # The decoding and the fit were done by a finished child, not by the worker itself.
+    assert reaped1 - reaped0 > own1 - own0, (own1 - own0, reaped1 - reaped0)
+    assert not probe.failures and probe.worst_ms < HEALTH_BOUND_MS, probe.latencies_ms
+
+
+def test_a_bad_upload_found_by_the_refit_process_is_a_4xx(
+    refit_server: Server, sim_fit: SimulatedScan
+) -> None:
+    before = _versions(refit_server)
+    labels = sim_fit.labels.astype("<u4").tobytes()[:-4]  # one label short
+    r = httpx.post(refit_server.url + "/calibrate/fused", params={"sensor": OUSTER},
+                   files=_pair(kitti_bytes(sim_fit.scan), labels), headers=ADMIN, timeout=300)
+    assert r.status_code == 422, r.text
+    error = r.json()["error"]
+    assert error.startswith("set 1, part 'labels' ('l.label'): ")
+    assert "labels for a scan of" in error
+    assert _versions(refit_server) == before
