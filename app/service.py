@@ -18,6 +18,7 @@ from app.errors import (
     Conflict,
     InvalidParameter,
     ModelLoadError,
+    NoMatchingProfile,
     NotFound,
     PayloadTooLarge,
 )
@@ -76,6 +77,18 @@ class RefitBases:
     reference: dict[str, bytes] | None = None
 
 
+def _check_upload(scan: Scan, profile: SensorProfile, what: str) -> None:
+    """Refuse an uploaded scan that contradicts the profile it is to calibrate (its beam
+    layout or its intensity units), exactly as ``/segment?sensor=`` refuses it: a version
+    fitted from another sensor's scan is published for good (an OS1-64 scan sent as a
+    VLP-32C's gave Q = 65535)."""
+    try:
+        check_explicit(scan, profile.name, profile)
+    except NoMatchingProfile as exc:
+        raise NoMatchingProfile(f"{what} is not a scan of {profile.name}: {exc}",
+                                exc.candidates) from exc
+
+
 def fit_refit(
     kind: RefitKind, bases: RefitBases, sets: Sequence[tuple[Any, ...]], *,
     ontology: str = "rellis", items: Sequence[ScanItem] = (), mapper: ScanMapper | None = None,
@@ -84,9 +97,11 @@ def fit_refit(
     """The CPU-heavy half of a refit (nothing published; no service state, so it can run in
     a child process): ``modes`` / ``fused`` from (scan, labels) pairs in ``ontology`` and/or
     scan files ``items`` (streamed, see :meth:`LidarSegService.calibrate_fused`), ``q`` from
-    (ouster scan, labels, velodyne scan, labels) sets. Intensities no sensor can return are
-    masked first, with each scan's own profile's limit."""
-    limit = SensorProfile.model_validate_json(bases.base[PROFILE_FILE]).max_raw_intensity
+    (ouster scan, labels, velodyne scan, labels) sets. A scan that contradicts its profile
+    (another beam layout, other intensity units) is refused (NoMatchingProfile, 422); then
+    intensities no sensor can return are masked, with each scan's own profile's limit."""
+    profile = SensorProfile.model_validate_json(bases.base[PROFILE_FILE])
+    limit = profile.max_raw_intensity
     if kind == "q":
         if not sets:
             raise InvalidParameter(
@@ -94,14 +109,18 @@ def fit_refit(
                 "velodyne_labels parts"
             )
         assert bases.reference is not None, "a Q(r) refit needs the reference sensor's files"
-        ref_limit = SensorProfile.model_validate_json(
-            bases.reference[PROFILE_FILE]).max_raw_intensity
-        quads = [(mask_impossible_intensity(os_scan, ref_limit), os_labels,
+        reference = SensorProfile.model_validate_json(bases.reference[PROFILE_FILE])
+        for i, (os_scan, _, vel_scan, _) in enumerate(sets, start=1):
+            _check_upload(os_scan, reference, f"set {i}, the Ouster scan")
+            _check_upload(vel_scan, profile, f"set {i}, the Velodyne scan")
+        quads = [(mask_impossible_intensity(os_scan, reference.max_raw_intensity), os_labels,
                   mask_impossible_intensity(vel_scan, limit), vel_labels)
                  for os_scan, os_labels, vel_scan, vel_labels in sets]
         return refit_q(bases.base, bases.reference, quads)
     if not sets and not items:
         raise InvalidParameter("upload at least one pair of 'scan' and 'labels' parts")
+    for i, (scan, _) in enumerate(sets, start=1):
+        _check_upload(scan, profile, f"set {i}, the scan")
     pairs = [(mask_impossible_intensity(scan, limit), labels) for scan, labels in sets]
     refit = refit_modes if kind == "modes" else refit_fused
     return refit(bases.base, pairs, ontology=ontology, items=items, mapper=mapper, cache=cache,

@@ -1,6 +1,6 @@
 """/calibrate refits against a real server process: the fit runs in a child process of its
-own (app.api.refits), so the worker's event loop keeps answering, and a bad upload found there
-still comes back as the same one-sentence 4xx."""
+own (app.api.refits), so the worker's event loop keeps answering; a bad upload found there
+still comes back as the same one-sentence 4xx, and a scan of another sensor is refused."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import httpx
 import psutil
 import pytest
 
-from tests.api.helpers import OUSTER, TOKEN, kitti_bytes
+from tests.api.helpers import OUSTER, TOKEN, VELODYNE, kitti_bytes
 from tests.hostile.helpers import OCTET
 from tests.hostile.servers import HealthProbe, Server, start_limited, stop_server
 from tests.simulator import SimulatedScan
@@ -54,8 +54,8 @@ def _cpu(pid: int) -> tuple[float, float]:
     return own.user + own.system, reaped
 
 
-def _versions(server: Server) -> list[int]:
-    return list(httpx.get(f"{server.url}/profiles/{OUSTER}").json()["versions"])
+def _versions(server: Server, profile: str = OUSTER) -> list[int]:
+    return list(httpx.get(f"{server.url}/profiles/{profile}").json()["versions"])
 
 
 def test_a_refit_runs_outside_the_worker_and_healthz_answers(
@@ -88,3 +88,18 @@ def test_a_bad_upload_found_by_the_refit_process_is_a_4xx(
     assert error.startswith("set 1, part 'labels' ('l.label'): ")
     assert "labels for a scan of" in error
     assert _versions(refit_server) == before
+
+
+def test_a_scan_of_another_sensor_is_refused_before_anything_is_published(
+    refit_server: Server, sim_fit: SimulatedScan
+) -> None:
+    """An OS1-like 64 x 2048 scan sent to refit the VLP-32C is refused as /segment?sensor=
+    refuses it; before, it was fitted and published (a Q(r) of 65535)."""
+    before = _versions(refit_server, VELODYNE)
+    r = httpx.post(refit_server.url + "/calibrate/modes", params={"sensor": VELODYNE},
+                   files=_pair(kitti_bytes(sim_fit.scan), sim_fit.labels.astype("<u4").tobytes()),
+                   headers=ADMIN, timeout=300)
+    assert r.status_code == 422, r.text
+    assert r.json()["error"].startswith(f"set 1, the scan is not a scan of {VELODYNE}: ")
+    assert r.json()["candidates"]
+    assert _versions(refit_server, VELODYNE) == before
