@@ -132,6 +132,12 @@ def _decision(name: str, reason: str, structure: ScanStructure,
 
 def _no_returns_decision(profiles: Mapping[str, SensorProfile], structure: ScanStructure,
                          why: str) -> RoutingDecision:
+    """Every point gets label 0: the profile whose beam layout the returns match, if any
+    (the answer then names the scan's own sensor), else the first reference profile."""
+    for name, profile in profiles.items():
+        layout = layout_of(name, profile.layout)
+        if structure.returns and layout is not None and compare(structure, layout).ok:
+            return _decision(name, f"{why}: every point gets label 0", structure)
     references = [n for n, p in profiles.items() if p.reference_profile is None]
     name = references[0] if references else next(iter(profiles))
     return _decision(name, f"{why}: every point gets label 0", structure)
@@ -168,7 +174,8 @@ def route(
     structure = measure(scan, profiles.values())
     evidence = evidence or intensity_evidence(scan.intensity)
     if structure.returns == 0 or evidence.count == 0:
-        why = "no returns" if structure.returns == 0 else "no finite intensity"
+        why = ("no returns" if structure.returns == 0 else
+               "no usable intensity (none is finite and within any profile's units)")
         return _no_returns_decision(profiles, structure, why)
     found = [assess(n, p, structure, scan, evidence, check_units=intensity_scale is None)
              for n, p in profiles.items()]

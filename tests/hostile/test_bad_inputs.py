@@ -362,6 +362,22 @@ def test_extreme_intensities_do_not_sway_routing_of_a_velodyne_scan(
     np.testing.assert_array_equal(got, segment_rows(module_client, removed, sensor=VELODYNE)[0])
 
 
+@pytest.mark.parametrize("value", [1e6, -5.0, np.nan])
+def test_a_velodyne_scan_without_one_usable_intensity_is_still_routed_by_its_beams(
+    module_client: TestClient, sim_velodyne: SimulatedScan, value: float
+) -> None:
+    """Every intensity impossible: every label 0, but the answer names the scan's own sensor
+    (its beam layout) and says why, rather than the first reference profile."""
+    data = rows(sim_velodyne.scan.xyz, np.full(len(sim_velodyne.scan), value, np.float32))
+    resp = module_client.post("/segment", content=data.tobytes(),
+                              headers={"Content-Type": OCTET, "Accept": "application/json"})
+    assert resp.status_code == 200, resp.text
+    body = resp.json()
+    assert body["sensor"] == VELODYNE
+    assert body["routing"].startswith("no usable intensity")
+    assert set(body["counts"]) == {"unlabelled"}
+
+
 @pytest.mark.parametrize("sensor", [OUSTER, VELODYNE, None])
 def test_degenerate_scans_are_labelled_zero(module_client: TestClient, sensor: str | None) -> None:
     cases = {
