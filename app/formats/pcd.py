@@ -237,6 +237,43 @@ def _check_lzf(block: memoryview, uncompressed: int) -> None:
         )
 
 
+#: The identity VIEWPOINT (tx ty tz qw qx qy qz): points already in the sensor frame.
+IDENTITY_VIEWPOINT = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+
+
+def _in_sensor_frame(xyz: np.ndarray, viewpoint: Sequence[float]) -> np.ndarray:
+    """(N, 3) float32 points of a PCD file in the frame of the sensor that took them.
+
+    PCD's ``VIEWPOINT tx ty tz qw qx qy qz`` is the sensor's pose in the cloud's frame (PCL's
+    ``sensor_origin_`` / ``sensor_orientation_``). Every range, normal and angle of incidence
+    here is measured from the sensor at the origin, so a cloud written in another frame is
+    brought back: p_sensor = R(q)ᵀ (p - t). The identity (the common case) costs nothing.
+    """
+    vp = np.asarray(viewpoint, dtype=np.float64)
+    if vp.shape != (7,) or not np.all(np.isfinite(vp)):
+        raise BadInput("the PCD VIEWPOINT must be 7 finite numbers: tx ty tz qw qx qy qz")
+    if tuple(vp) == IDENTITY_VIEWPOINT:
+        return xyz
+    t, q = vp[:3], vp[3:]
+    norm = float(np.linalg.norm(q))
+    if not 0.5 < norm < 2.0:
+        raise BadInput(
+            f"the PCD VIEWPOINT quaternion (qw qx qy qz) has norm {norm:.3g}, not 1; write the "
+            "sensor's orientation as a unit quaternion (identity: 1 0 0 0)"
+        )
+    w, x, y, z = q / norm
+    rot = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+    # Row vectors: (p - t) R is Rᵀ (p - t) for each point.
+    out = ((xyz.astype(np.float64) - t) @ rot).astype(np.float32)
+    # (0, 0, 0) is a no-return by this service's convention, whatever the frame: kept.
+    out[~np.any(xyz != 0, axis=1)] = 0.0
+    return out
+
+
 def decode(
     body: memoryview,
     *,
@@ -251,7 +288,8 @@ def decode(
         max_points: refuse more points than this (checked from the header).
 
     Returns:
-        Scan with ``xyz`` (N, 3) float32 metres, ``intensity`` (N,) float32 as stored, other
+        Scan with ``xyz`` (N, 3) float32 metres in the sensor's frame (a VIEWPOINT other
+        than the identity is undone), ``intensity`` (N,) float32 as stored, other
         fields in ``extra`` as (N,) arrays of their PCD type, and a beam-major ``grid`` when the
         cloud is organised (HEIGHT > 1).
 
@@ -294,7 +332,7 @@ def decode(
     extra = {name: native(data[stored]) for name, stored in columns.items() if name not in used}
     grid = Grid(meta.height, meta.width, "beam-major") if meta.height > 1 else None
     return Scan(
-        xyz=stack_xyz(data["x"], data["y"], data["z"]),
+        xyz=_in_sensor_frame(stack_xyz(data["x"], data["y"], data["z"]), meta.viewpoint),
         intensity=data[intensity].astype(np.float32),
         grid=grid,
         extra=extra,

@@ -223,6 +223,32 @@ def test_data_beyond_the_declared_points_is_refused() -> None:
         decode_scan(packed + b"junk!", PCD)
 
 
+def test_a_viewpoint_other_than_the_identity_is_undone() -> None:
+    """VIEWPOINT is the sensor's pose in the cloud's frame: points come back in the sensor's
+    frame (ranges from the sensor), and (0, 0, 0) no-returns stay no-returns."""
+    rng = np.random.default_rng(3)
+    sensor = rng.uniform(-20, 20, (50, 3)).astype(np.float32)
+    sensor[7] = 0.0  # a no-return
+    half = np.deg2rad(30.0) / 2  # 30 degrees about z, then a translation
+    q = (np.cos(half), 0.0, 0.0, np.sin(half))
+    c, s_ = np.cos(2 * half), np.sin(2 * half)
+    rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+    t = np.array([100.0, -5.0, 2.0])
+    world = (sensor.astype(np.float64) @ rot.T + t).astype(np.float32)
+    world[7] = 0.0
+    pts = np.column_stack([world, np.full(50, 7.0, np.float32)]).astype(np.float32)
+    header = pcd_header(width=50).replace(
+        b"VIEWPOINT 0 0 0 1 0 0 0", b"VIEWPOINT 100 -5 2 %r 0 0 %r" % (float(q[0]), float(q[3])))
+    got = decode_scan(header + pts.tobytes(), PCD)
+    np.testing.assert_allclose(got.xyz, sensor, atol=2e-4)
+    assert np.all(got.xyz[7] == 0)
+    identity = decode_scan(pcd_header(width=50) + pts.tobytes(), PCD)
+    np.testing.assert_array_equal(identity.xyz, world)  # as stored
+    bad = pcd_header(width=50).replace(b"VIEWPOINT 0 0 0 1 0 0 0", b"VIEWPOINT 0 0 0 0 0 0 0")
+    with pytest.raises(BadInput, match="unit quaternion"):
+        decode_scan(bad + pts.tobytes(), PCD)
+
+
 def test_lzf_bomb_claim() -> None:
     payload = lzf.compress(b"\0" * 160 * 1000)
     # 160 kB of zeros compress ~87:1, the best LZF can do; a claim of 256 MB from it is a lie.
