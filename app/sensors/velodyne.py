@@ -111,7 +111,12 @@ def layout_from_calibration(text: str | bytes, *, source: str = "") -> BeamLayou
             source=source or "ROS velodyne driver calibration YAML",
         )
     except ValueError as exc:
-        raise InvalidParameter(f"the Velodyne calibration is not a real one: {exc}") from exc
+        # pydantic's ValidationError (a ValueError) lists every error over several lines with
+        # a URL: the first error's own message is the sentence.
+        errors = getattr(exc, "errors", None)
+        why = (str(errors()[0].get("msg", exc)).removeprefix("Value error, ")
+               if callable(errors) and errors() else str(exc).splitlines()[0])
+        raise InvalidParameter(f"the Velodyne calibration is not a real one: {why}") from exc
 
 
 def ring_elevations(

@@ -1,4 +1,5 @@
-"""Uploaded sensor documents that nest too deep are refused in one sentence, not a 500."""
+"""Uploaded sensor documents that nest too deep, or that the layout refuses, get one sentence
+(a 422), never a 500 or a validation dump."""
 
 from __future__ import annotations
 
@@ -43,3 +44,14 @@ def test_deeply_nested_ouster_metadata(metadata: Any) -> None:
 def test_deeply_nested_velodyne_calibration(text: str) -> None:
     with pytest.raises(InvalidParameter, match=f"nests more than {MAX_NESTING} levels"):
         layout_from_calibration(text)
+
+
+def test_a_calibration_pydantic_refuses_gets_one_sentence() -> None:
+    """16 lasers at one elevation: the layout's own check, as one line (no pydantic dump)."""
+    text = "lasers:\n" + "".join(
+        f"- {{laser_id: {k}, vert_correction: 0.1}}\n" for k in range(16))
+    with pytest.raises(InvalidParameter) as info:
+        layout_from_calibration(text)
+    message = str(info.value)
+    assert message == ("the Velodyne calibration is not a real one: beam elevations must be "
+                       "distinct (one per beam)")
