@@ -46,6 +46,7 @@ import httpx
 import numpy as np
 import psutil
 
+from bench.measure import parse_server_timing
 from bench.results_doc import lookup
 
 T = TypeVar("T")
@@ -73,16 +74,6 @@ TARGETS: tuple[tuple[str, str, str, float], ...] = (
      "<=", 50),
     ("2M random points: /healthz p99 (ms)", "pathological.random_2m.healthz_ms.p99", "<=", 50),
 )
-
-
-def parse_server_timing(header: str) -> dict[str, float]:
-    """``"queue;dur=0.1, pipeline;dur=19.8"`` -> ``{"queue": 0.1, "pipeline": 19.8}``."""
-    out = {}
-    for part in header.split(","):
-        name, _, dur = part.strip().partition(";dur=")
-        with contextlib.suppress(ValueError):
-            out[name] = float(dur)
-    return out
 
 
 def percentiles(values: list[float]) -> dict[str, float]:

@@ -38,10 +38,11 @@ the in-process labels); 3 no target failed, but a phase was still disturbed afte
 so the run proves nothing either way (which phases and which targets is printed last).
 
 Adding a phase (e.g. an overload phase from its own module): measure it in a function that
-returns a dict with the :meth:`LoadMeter.phase` fields, call it through
+returns a dict with the :meth:`bench.measure.LoadMeter.phase` fields, call it through
 ``PhaseRunner.run("<section>.<case>", ...)`` in :func:`main` (the result lands in
-``doc[section][case]`` and ``doc["phases"]``), and list its targets in :data:`TARGETS` with
-that phase name in ``phases``.
+``doc[section][case]`` and ``doc["phases"]``), and list its targets in
+:data:`bench.targets.TARGETS` with that phase name in ``phases``. How phases are measured is
+:mod:`bench.measure`; the targets, the verdict and the printed table are :mod:`bench.targets`.
 """
 
 from __future__ import annotations
@@ -65,13 +66,12 @@ import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
 import shutil  # noqa: E402
-import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
-from collections.abc import Callable, Iterator  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from functools import partial  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -86,7 +86,21 @@ from app.pipeline.segmenter import PROFILE_FILE, Segmenter  # noqa: E402
 from app.profiles import SensorProfile  # noqa: E402
 from app.store import ModelStore  # noqa: E402
 from bench import overload  # noqa: E402
-from bench.results_doc import lookup  # noqa: E402
+from bench.measure import (  # noqa: E402
+    DEFAULT_RETRIES,
+    DEFAULT_RETRY_WAIT_S,
+    DISTURBED_CORES,
+    LoadMeter,
+    PhaseRunner,
+    median_stages,
+    parse_server_timing,
+    percentiles,
+)
+from bench.targets import (  # noqa: E402
+    check_targets,
+    table,
+    verdict,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 OUSTER = "ouster-os1-64"
@@ -123,65 +137,9 @@ ONBOARDED: dict[str, Onboarded] = {
         metadata="ouster-sdk/recordings/OS-2-128-U1_v2.3.0_1024x10.json",
     ),
 }
-#: Foreign CPU (cores, averaged over a phase) above which a phase is flagged as disturbed.
-DISTURBED_CORES = 0.25
 MIB = 1 << 20
 
-#: Exit statuses of :func:`main` (2 is argparse's usage error).
-EXIT_PASS, EXIT_FAIL, EXIT_DISTURBED = 0, 1, 3
-#: How many times a disturbed phase is measured again before the run gives up on it.
-DEFAULT_RETRIES = 2
-#: Seconds to wait before measuring a disturbed phase again: foreign load on the shared
-#: machine comes in bursts (another engineer's test run), and waiting lets a burst pass.
-DEFAULT_RETRY_WAIT_S = 10.0
 
-
-@dataclass(frozen=True)
-class Target:
-    """One of the issue's targets: ``value(key) op bound``.
-
-    ``phases`` are the phases (``"<section>.<case>"``) the value is computed from: the check
-    counts only when each of them ran undisturbed. A latency measured under foreign load says
-    nothing about our code, and a ratio to the reference is even wrong-way round (other jobs
-    slow the reference's threads more than our path, so the speed-up *improves* under load).
-    """
-
-    name: str
-    key: str
-    op: str  # "<=" or ">="
-    bound: float
-    phases: tuple[str, ...] = ()
-
-
-#: The issue's targets.
-TARGETS: tuple[Target, ...] = (
-    Target("OS1-64 default profile, 1 worker, p50 (ms)", "http.os1_default.latency_ms.p50",
-           "<=", 35, ("http.os1_default",)),
-    Target("OS1-64 default profile, 1 worker, p99 (ms)", "http.os1_default.latency_ms.p99",
-           "<=", 70, ("http.os1_default",)),
-    Target("OS1-64 mode-table path, 1 worker, p50 (ms)", "http.os1_modes.latency_ms.p50",
-           "<=", 25, ("http.os1_modes",)),
-    Target("VLP-32C default profile, 1 worker, p50 (ms)", "http.vlp_default.latency_ms.p50",
-           "<=", 40, ("http.vlp_default",)),
-    # Issue 12: a sensor registered with lidarseg profiles create, its own 128 x 1024 frame.
-    Target("OS2-128 registered profile, 1 worker, p50 (ms)", "http.os2_default.latency_ms.p50",
-           "<=", 35, ("http.os2_default",)),
-    # One core each: the worker runs on one core, so does the 1-thread reference; the 2-thread
-    # reference (both cores) is reported beside it.
-    # Like for like: the reference workload is a computation on the decoded scan in one
-    # process, so it is compared with our in-process decode -> labels on the same core (the
-    # ratio to our HTTP p50, which adds the transport the reference never pays, is reported too).
-    Target("speed-up over the 1-core reference, OS1-64, in-process",
-           "speedup.os1_inprocess_vs_1thread", ">=", 8,
-           ("inprocess.os1_default", "reference.os1_1t")),
-    Target("2 workers x 4 clients, OS1-64 scans/s", "http.os1_concurrent.scans_per_s",
-           ">=", 50, ("http.os1_concurrent",)),
-    # Peak memory, not time: other jobs on the machine do not change it.
-    Target("peak RSS per worker (MiB)", "rss_mib_max", "<=", 400),
-)
-
-
-# ---------------------------------------------------------------------------- measurement
 def machine() -> dict[str, Any]:
     """Cores, CPU model (``/proc/cpuinfo``), memory, load and library versions."""
     model = platform.processor() or platform.machine()
@@ -205,134 +163,6 @@ def machine() -> dict[str, Any]:
         "versions": versions,
         "pinned_env": PINNED_ENV,
     }
-
-
-def percentiles(values_ms: list[float]) -> dict[str, float]:
-    """p50/p90/p99/mean/min/max of latencies in ms (linear interpolation, numpy's default)."""
-    a = np.asarray(values_ms, dtype=np.float64)
-    if a.size == 0:
-        return {}
-    p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return {
-        "p50": round(float(p50), 3),
-        "p90": round(float(p90), 3),
-        "p99": round(float(p99), 3),
-        "mean": round(float(a.mean()), 3),
-        "min": round(float(a.min()), 3),
-        "max": round(float(a.max()), 3),
-    }
-
-
-def parse_server_timing(header: str) -> dict[str, float]:
-    """``"decode;dur=0.05, normals;dur=9.1"`` -> ``{"decode": 0.05, "normals": 9.1}`` (ms)."""
-    out: dict[str, float] = {}
-    for item in header.split(","):
-        name, *params = (p.strip() for p in item.split(";"))
-        for p in params:
-            key, _, value = p.partition("=")
-            if name and key == "dur":
-                with contextlib.suppress(ValueError):
-                    out[name] = float(value)
-    return out
-
-
-def median_stages(samples: list[dict[str, float]]) -> dict[str, float]:
-    """Per-key median (ms) over dicts of stage timings, keys in first-seen order."""
-    keys: list[str] = []
-    for s in samples:
-        keys.extend(k for k in s if k not in keys)
-    return {
-        k: round(statistics.median([s[k] for s in samples if k in s]), 3) for k in keys
-    }
-
-
-class LoadMeter:
-    """CPU seconds used during a phase by processes that are not ours (other jobs).
-
-    ``own`` returns the pids whose CPU counts as ours (this process, the server, its workers).
-    """
-
-    def __init__(self, own: Callable[[], list[int]]) -> None:
-        self.own = own
-
-    @staticmethod
-    def _busy() -> float:
-        t = psutil.cpu_times()
-        return float(sum(t) - t.idle - getattr(t, "iowait", 0.0))
-
-    @staticmethod
-    def _cpu(pids: list[int]) -> dict[int, float]:
-        out = {}
-        for pid in pids:
-            with contextlib.suppress(psutil.Error):
-                c = psutil.Process(pid).cpu_times()
-                out[pid] = c.user + c.system
-        return out
-
-    @contextlib.contextmanager
-    def phase(self, into: dict[str, Any]) -> Iterator[None]:
-        pids = self.own()
-        own0, busy0, t0 = self._cpu(pids), self._busy(), time.perf_counter()
-        yield
-        own1, busy1, wall = self._cpu(pids), self._busy(), time.perf_counter() - t0
-        own = sum(own1[p] - own0[p] for p in own1 if p in own0)
-        foreign = max(0.0, (busy1 - busy0) - own) / max(wall, 1e-9)
-        into["foreign_cores"] = round(foreign, 3)
-        into["load_avg_1m"] = round(os.getloadavg()[0], 2)
-        into["disturbed"] = foreign > DISTURBED_CORES
-
-
-class PhaseRunner:
-    """Runs the benchmark's phases, again while they are disturbed, and records them.
-
-    ``run(name, measure)`` calls ``measure()`` (a dict with the :meth:`LoadMeter.phase`
-    fields) up to ``1 + retries`` times, waiting ``wait_s`` before each retry, and stops at
-    the first undisturbed attempt. When every attempt was disturbed it keeps the least
-    disturbed one, still flagged. The kept result goes to ``doc[section][case]`` for a name
-    ``"<section>.<case>"``, with ``attempts`` (the foreign cores of every attempt), and a
-    summary to ``doc["phases"][name]``, which :func:`check_targets` and :func:`verdict` read.
-    """
-
-    def __init__(self, doc: dict[str, Any], retries: int = DEFAULT_RETRIES,
-                 wait_s: float = DEFAULT_RETRY_WAIT_S,
-                 sleep: Callable[[float], None] = time.sleep,
-                 log: Callable[[str], None] = print) -> None:
-        if retries < 0 or wait_s < 0:
-            raise ValueError("retries and wait_s must be non-negative")
-        self.doc, self.retries, self.wait_s = doc, retries, wait_s
-        self.sleep, self.log = sleep, log
-
-    def run(self, name: str, measure: Callable[[], dict[str, Any]]) -> dict[str, Any]:
-        section, dot, case = name.partition(".")
-        if not (section and dot and case):
-            raise ValueError(f"phase names are '<section>.<case>', got {name!r}")
-        attempts: list[float] = []
-        kept: dict[str, Any] | None = None
-        for attempt in range(1, self.retries + 2):
-            res = measure()
-            foreign = float(res["foreign_cores"])
-            attempts.append(foreign)
-            if kept is None or not res["disturbed"] or foreign < kept["foreign_cores"]:
-                kept = res
-            if not res["disturbed"]:
-                break
-            if attempt <= self.retries:
-                self.log(f"{name}: disturbed (other processes used {foreign:.2f} cores > "
-                         f"{DISTURBED_CORES}); measuring it again in {self.wait_s:g} s "
-                         f"(attempt {attempt + 1} of {self.retries + 1})")
-                self.sleep(self.wait_s)
-            else:
-                self.log(f"{name}: still disturbed after {attempt} attempts (foreign cores "
-                         f"{', '.join(f'{a:.2f}' for a in attempts)})")
-        assert kept is not None  # the loop runs at least once
-        kept["attempts"] = attempts
-        self.doc.setdefault(section, {})[case] = kept
-        self.doc.setdefault("phases", {})[name] = {
-            "disturbed": bool(kept["disturbed"]),
-            "foreign_cores": kept["foreign_cores"],
-            "attempts": len(attempts),
-        }
-        return kept
 
 
 def inprocess(
@@ -640,149 +470,6 @@ def reference(scan: Path, version_dir: Path, scale: float, threads: int, repeat:
     return res
 
 
-# ---------------------------------------------------------------------------- report
-def check_targets(doc: dict[str, Any],
-                  targets: tuple[Target, ...] = TARGETS) -> list[dict[str, Any]]:
-    """Each target's value and status: ``PASS``; ``FAIL`` (missed on undisturbed measurements,
-    or not measured at all); ``DISTURBED`` (a phase it reads was disturbed or never recorded
-    in ``doc["phases"]``: the value proves nothing, whichever side of the bound it is on).
-    ``pass`` is true for ``PASS`` only."""
-    phases = doc.get("phases", {})
-    out = []
-    for t in targets:
-        value = lookup(doc, t.key)
-        met = value is not None and (value <= t.bound if t.op == "<=" else value >= t.bound)
-        unsure = [p for p in t.phases if phases.get(p, {}).get("disturbed", True)]
-        if value is None:
-            status = "FAIL"
-        elif unsure:
-            status = "DISTURBED"
-        else:
-            status = "PASS" if met else "FAIL"
-        out.append({"target": t.name, "key": t.key, "op": t.op, "bound": t.bound,
-                    "value": value, "met": bool(met), "status": status,
-                    "disturbed_phases": unsure, "pass": status == "PASS"})
-    return out
-
-
-def verdict(doc: dict[str, Any]) -> tuple[int, list[str]]:
-    """The run's exit status and the lines that say why (``doc["targets"]`` is checked)."""
-    failed = [t for t in doc["targets"] if t["status"] == "FAIL"]
-    unsure = [t for t in doc["targets"] if t["status"] == "DISTURBED"]
-    phases = doc.get("phases", {})
-    disturbed = [n for n, p in phases.items() if p["disturbed"]]
-    lines = []
-    for t in failed:
-        lines.append(f"FAIL: {t['target']}: {_fmt(t['value'])} {t['op']} {t['bound']} missed")
-    if not doc.get("labels_match_inprocess", True):
-        lines.append("FAIL: the labels over HTTP differ from the in-process labels")
-    for n in disturbed:
-        p = phases[n]
-        lines.append(f"DISTURBED: phase {n}: other processes used {p['foreign_cores']:.2f} "
-                     f"cores (> {DISTURBED_CORES}) in each of {p['attempts']} attempt(s)")
-    for t in unsure:
-        side = "meets" if t["met"] else "misses"
-        lines.append(f"NOT CHECKED: {t['target']} (reads disturbed "
-                     f"{', '.join(t['disturbed_phases'])}; measured {_fmt(t['value'])}, "
-                     f"which {side} {t['op']} {t['bound']})")
-    if failed or not doc.get("labels_match_inprocess", True):
-        return EXIT_FAIL, ["RESULT: FAIL", *lines]
-    if disturbed:
-        return EXIT_DISTURBED, [
-            "RESULT: DISTURBED (no target failed, but other processes loaded the machine during "
-            "the phases below even after retries: run it again on a quieter machine)", *lines]
-    retried = sum(p["attempts"] - 1 for p in phases.values())
-    return EXIT_PASS, [f"RESULT: PASS (every target met, no phase disturbed; {retried} "
-                       "disturbed attempt(s) measured again)"]
-
-
-def _fmt(v: Any, nd: int = 1) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:.{nd}f}"
-    return str(v)
-
-
-def _flag(res: dict[str, Any]) -> str:
-    """`` *`` for a disturbed phase, ``(n)`` when it took n attempts."""
-    n = len(res.get("attempts", ()))
-    return (" *" if res.get("disturbed") else "") + (f" ({n})" if n > 1 else "")
-
-
-def table(doc: dict[str, Any]) -> str:
-    m = doc["machine"]
-    lines = [
-        f"machine: {m['cpu_model']}, {m['cores']} cores ({m['usable_cores']} usable), "
-        f"{m['memory_gib']} GiB; load at start {m['load_avg_start']}",
-        f"pinned: {', '.join(f'{k}={v}' for k, v in m['pinned_env'].items())} (one core per "
-        "worker)",
-        "classifier of the default profile: "
-        + ", ".join(f"{k} {v['classifier']} (v{v['version']})"
-                    for k, v in doc["stores"]["profiles"].items()),
-        "registered for the bench (lidarseg profiles create, default store copy): "
-        + (", ".join(f"{k} {v['profile']} (v{v['version']}, {v['model']} from {v['from']}; "
-                     f"routed without sensor= to "
-                     f"{v.get('routed_without_sensor', {}).get('profile', '-')})"
-                     for k, v in doc.get("onboarded", {}).items()) or "none"),
-        "",
-        "HTTP (client-side latency, keep-alive)",
-        f"{'case':<16}{'workers':>8}{'clients':>8}{'requests':>9}{'p50 ms':>9}{'p99 ms':>9}"
-        f"{'scans/s':>9}{'Mpts/s':>8}{'cpu ms':>8}{'foreign':>9}",
-    ]
-    for key, res in doc["http"].items():
-        lat = res["latency_ms"]
-        flag = _flag(res)
-        lines.append(
-            f"{key:<16}{res['workers']:>8}{res['clients']:>8}{res['requests']:>9}"
-            f"{_fmt(lat['p50']):>9}{_fmt(lat['p99']):>9}{_fmt(res['scans_per_s']):>9}"
-            f"{res['points_per_s'] / 1e6:>8.2f}{_fmt(res.get('server_cpu_ms_per_request')):>8}"
-            f"{_fmt(res.get('foreign_cores'), 2):>9}{flag}"
-        )
-    lines.append("cpu ms: worker CPU per request (all its threads); foreign: cores used by other "
-                 "processes during the phase; (n): measured n times, disturbed before")
-    over = {k: v["http_overhead_ms"]["p50"] for k, v in doc["http"].items()
-            if "http_overhead_ms" in v}
-    lines.append("HTTP overhead p50 (latency - server decode+pipeline+encode, ms): " + ", ".join(
-        f"{k} {v:.1f}" for k, v in over.items()))
-    lines.append("peak RSS per worker (MiB): " + ", ".join(
-        f"{k}: {'/'.join(_fmt(x) for x in v)}" for k, v in doc["rss_mib"].items()))
-    lines += ["", "in-process stages (median ms, one core)"]
-    cases = list(doc["inprocess"])
-    stages: list[str] = []
-    for c in cases:
-        stages.extend(s for s in doc["inprocess"][c]["stages_ms"] if s not in stages)
-    lines.append(f"{'stage':<14}" + "".join(f"{c:>16}" for c in cases))
-    for s in stages:
-        lines.append(f"{s:<14}" + "".join(
-            f"{_fmt(doc['inprocess'][c]['stages_ms'].get(s), 2):>16}" for c in cases))
-    lines.append(f"{'foreign':<14}" + "".join(
-        f"{_fmt(doc['inprocess'][c].get('foreign_cores'), 2) + _flag(doc['inprocess'][c]):>16}"
-        for c in cases))
-    lines += ["", "reference workload (open3d KD-tree normals r=0.3 m/10 nn + α net on every "
-              "return + nearest mode), median ms"]
-    for key, res in doc["reference"].items():
-        st = res["stages_ms"]
-        lines.append(
-            f"{key:<10} {res['points_with_return']:>7} pts  total {res['total_ms']['p50']:7.1f}"
-            f"  normals {st['normals']:7.1f}  alpha {st['alpha']:6.1f}"
-            f"  foreign {res.get('foreign_cores', 0):.2f}{_flag(res)}"
-        )
-    sp = doc["speedup"]
-    lines.append(f"speed-up OS1-64 (reference p50 / our in-process total, like for like): vs 1 "
-                 f"thread {sp['os1_inprocess_vs_1thread']:.1f}x, vs 2 threads "
-                 f"{sp['os1_inprocess_vs_2threads']:.1f}x")
-    lines.append(f"speed-up OS1-64 (reference p50 / HTTP default p50): vs 1 thread "
-                 f"{sp['os1_vs_1thread']:.1f}x, vs 2 threads {sp['os1_vs_2threads']:.1f}x, "
-                 f"vs the faster {sp['os1_vs_best']:.1f}x")
-    lines += ["", "targets"]
-    for t in doc["targets"]:
-        lines.append(f"  [{t['status']}] {t['target']}: {_fmt(t['value'])} {t['op']} {t['bound']}")
-    if any(p["disturbed"] for p in doc.get("phases", {}).values()):
-        lines.append(f"  * other processes used > {DISTURBED_CORES} core during that phase, "
-                     "in every attempt: its numbers do not count")
-    lines.append(f"labels over HTTP == in-process labels: {doc['labels_match_inprocess']}")
-    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------- main

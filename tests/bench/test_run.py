@@ -22,25 +22,18 @@ from app.pipeline.segmenter import PROFILE_FILE
 from app.profiles import SensorProfile
 from app.service import LidarSegService
 from app.store import ModelStore
-from bench.reference import ReferenceWorkload
-from bench.run import (
+from bench.measure import (
     DISTURBED_CORES,
-    EXIT_DISTURBED,
-    EXIT_FAIL,
-    EXIT_PASS,
-    ONBOARDED,
-    TARGETS,
     LoadMeter,
     PhaseRunner,
-    check_targets,
-    lookup,
     median_stages,
-    onboard,
     parse_server_timing,
     percentiles,
-    prepare_stores,
-    verdict,
 )
+from bench.reference import ReferenceWorkload
+from bench.results_doc import lookup
+from bench.run import ONBOARDED, onboard, prepare_stores
+from bench.targets import EXIT_DISTURBED, EXIT_FAIL, EXIT_PASS, TARGETS, check_targets, verdict
 from tests.conftest import DATA_DIR, REPO, require
 
 STORE = REPO / "model_store"
