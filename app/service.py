@@ -7,6 +7,7 @@ nothing here knows about FastAPI.
 from __future__ import annotations
 
 import json
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -134,6 +135,7 @@ class LidarSegService:
         self.settings = settings
         self.store = store if store is not None else ModelStore(settings.store)
         self.registry = ProfileRegistry(self.store, threads=settings.ort_threads)
+        self._activation = threading.Lock()
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -250,8 +252,10 @@ class LidarSegService:
         return self.store.verify(name, version)
 
     def _publish(self, name: str, fitted: FittedVersion, activate: bool) -> int:
-        version = self.store.publish(name, fitted.files, activate=activate)
-        if activate:
+        if not activate:
+            return self.store.publish(name, fitted.files, activate=False)
+        with self._activation:  # see activate()
+            version = self.store.publish(name, fitted.files, activate=True)
             self.registry.refresh()
         return version
 
@@ -342,9 +346,12 @@ class LidarSegService:
                 f"version {version} of {name!r} cannot be activated: {exc}; the active version "
                 "is unchanged"
             ) from exc
-        self.store.set_active(name, version)
-        self.registry.refresh()
-        st = self.registry.state(name)
+        # One activation at a time in this process: the answer is this request's own change
+        # (concurrent ones answered {"active": 1, "serving": 2}, another's write read back).
+        with self._activation:
+            self.store.set_active(name, version)
+            self.registry.refresh()
+            st = self.registry.state(name)
         return {"name": name, "active": st.active, "serving": st.loaded}
 
     # ------------------------------------------------------------- onboarding

@@ -38,11 +38,11 @@ Files = list[tuple[str, tuple[str, bytes, str]]]
 
 @pytest.fixture(scope="module")
 def small_pair() -> tuple[bytes, bytes]:
-    """A 64 x 768 labelled scan (768 KiB: its upload stays in memory, under the 1 MiB spool
-    threshold) with at least 50 points of every class beyond 6 m: refit input only (768
-    columns is no Ouster mode, so /segment would refuse it as no sensor's scan; the tests
-    segment ``os1_body`` and ``vlp_body``)."""
-    s = simulate(default_scene(), rows=64, cols=768, gain=OUSTER_LIKE_GAIN, quantize=True)
+    """A 64 x 1024 labelled OS1-64-like scan (an Ouster mode: a refit refuses another
+    sensor's scan) with at least 50 points of every class beyond 6 m. Its upload is exactly
+    1 MiB, which stays in memory: Starlette spools a part to disk only once it is *over*
+    1 MiB, and the disk tests below must fail at the store's write, not the upload's."""
+    s = simulate(default_scene(), rows=64, cols=1024, gain=OUSTER_LIKE_GAIN, quantize=True)
     return kitti_bytes(s.scan), s.labels.astype("<u4").tobytes()
 
 
