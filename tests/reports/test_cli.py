@@ -147,11 +147,14 @@ def test_fit_q_writes_a_report_with_the_q_plot(
     store: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from app.scan import Scan
+    from app.sensors.known import KNOWN_LAYOUTS
     from tests.reports.conftest import Q_TRUE
     from tests.simulator import unorganised
 
     os_sim = simulate(default_scene(), rows=64, cols=2048, gain=OUSTER_LIKE_GAIN, quantize=True)
-    vel = unorganised(simulate(default_scene(), rows=32, cols=1024, gain=OUSTER_LIKE_GAIN))
+    # The VLP-32C's own beams: a refit refuses a scan that contradicts its profile's layout.
+    vel = unorganised(simulate(default_scene(), rows=32, cols=1024, gain=OUSTER_LIKE_GAIN,
+                               elevation_deg=KNOWN_LAYOUTS["velodyne-vlp32c"].elevations_deg))
     vel_scan = Scan(vel.scan.xyz,
                     np.clip(np.round(vel.scan.intensity / Q_TRUE), 0, 255).astype(np.float32))
     files = {"os.bin": os_sim.scan, "vel.bin": vel_scan}
