@@ -70,7 +70,10 @@ async def _domain_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, LidarSegError)
     status = http_status(exc)
     count_error(error_kind(exc))
-    if status >= 500:
+    if isinstance(exc, Overloaded):
+        # Load shedding working as designed (counted in lidarseg_rejected_total), not a fault.
+        log.info("request %s refused: %s", _request_id(request), exc)
+    elif status >= 500:
         # A failure of ours, described by a domain message (e.g. a corrupt model): log it.
         log.error("request %s failed: %s: %s", _request_id(request), type(exc).__name__, exc)
     headers: dict[str, str] = {}

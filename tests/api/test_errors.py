@@ -82,3 +82,20 @@ def test_error_kind() -> None:
     assert error_kind(domain.PayloadTooLarge("x")) == "payload_too_large"
     assert error_kind(domain.NotFound("x")) == "not_found"
     assert error_kind(RuntimeError("x")) == "runtime_error"
+
+
+def test_an_overload_refusal_is_not_logged_as_an_error(
+    app_with_faults: TestClient, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Load shedding is the design working: a 503 with Retry-After, logged at info (an
+    operator's error alerts must not fire on every refused scan); a corrupt model's 5xx still
+    logs an error."""
+    with caplog.at_level(logging.INFO, logger="lidarseg.api"):
+        resp = app_with_faults.get("/raise/Overloaded")
+        assert resp.status_code == 503 and resp.headers["Retry-After"] == "1"
+        app_with_faults.get("/raise/ModelLoadError")
+    records = [(r.levelno, r.getMessage()) for r in caplog.records if r.name == "lidarseg.api"]
+    refused = [lvl for lvl, msg in records if "refused" in msg]
+    failed = [lvl for lvl, msg in records if "ModelLoadError" in msg]
+    assert refused == [logging.INFO], records
+    assert failed == [logging.ERROR], records
