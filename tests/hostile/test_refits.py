@@ -1,9 +1,11 @@
 """/calibrate refits against a real server process: the fit runs in a child process of its
 own (app.api.refits), so the worker's event loop keeps answering; a bad upload found there
-still comes back as the same one-sentence 4xx, and a scan of another sensor is refused."""
+still comes back as the same one-sentence 4xx, a scan of another sensor is refused, and
+concurrent activations each answer their own change."""
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -11,6 +13,7 @@ import httpx
 import psutil
 import pytest
 
+from app.store import CHECKSUMS, ModelStore
 from tests.api.helpers import OUSTER, TOKEN, VELODYNE, kitti_bytes
 from tests.hostile.helpers import OCTET
 from tests.hostile.servers import HealthProbe, Server, start_limited, stop_server
@@ -103,3 +106,27 @@ def test_a_scan_of_another_sensor_is_refused_before_anything_is_published(
     assert r.json()["error"].startswith(f"set 1, the scan is not a scan of {VELODYNE}: ")
     assert r.json()["candidates"]
     assert _versions(refit_server, VELODYNE) == before
+
+
+def test_concurrent_activations_each_answer_their_own_version(refit_server: Server) -> None:
+    """Rounds of 8 simultaneous activations of 4 versions: every answer names the version its
+    own request activated (before activations were serialised, 25 of 40 named another's)."""
+    store = ModelStore(refit_server.store)
+    files = {k: v for k, v in store.verify(OUSTER, 1).items() if k != CHECKSUMS}
+    versions = [1, *(store.publish(OUSTER, files) for _ in range(3))]
+    answers: list[tuple[int, int, dict[str, object]]] = []
+
+    def activate(v: int) -> None:
+        r = httpx.post(f"{refit_server.url}/profiles/{OUSTER}/activate", params={"version": v},
+                       headers=ADMIN, timeout=60)
+        answers.append((v, r.status_code, r.json()))
+
+    for _ in range(5):
+        threads = [threading.Thread(target=activate, args=(versions[i % 4],)) for i in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    wrong = [a for a in answers
+             if a[1] != 200 or a[2].get("active") != a[0] or a[2].get("serving") != a[0]]
+    assert len(answers) == 40 and not wrong, wrong
