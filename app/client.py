@@ -115,7 +115,7 @@ def _json(resp: httpx.Response) -> Any:
     return _check(resp).json()
 
 
-def _server_timing(value: str) -> dict[str, float]:
+def parse_server_timing(value: str) -> dict[str, float]:
     """``"decode;dur=0.4, alpha;dur=9.1"`` -> ``{"decode": 0.4, "alpha": 9.1}``."""
     out: dict[str, float] = {}
     for item in value.split(","):
@@ -144,7 +144,7 @@ def _parse_segment(resp: httpx.Response) -> SegmentResponse:
         profile_version=int(version) if version.isdigit() else None,
         intensity_scale=float(h.get("x-intensity-scale", "nan")),
         routing=h.get("x-routing", ""),
-        timing_ms=_server_timing(h.get("server-timing", "")),
+        timing_ms=parse_server_timing(h.get("server-timing", "")),
         features=features,
     )
 

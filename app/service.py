@@ -41,7 +41,7 @@ from app.pipeline.segmenter import (
 )
 from app.profiles import EgoBox, SensorProfile
 from app.registry import ProfileRegistry
-from app.scan import Scan, intensity_evidence, mask_impossible_intensity
+from app.scan import IntensityEvidence, Scan, intensity_evidence, mask_impossible_intensity
 from app.store import ModelStore, parse_version
 
 Labels = np.ndarray
@@ -78,13 +78,28 @@ class RefitBases:
     reference: dict[str, bytes] | None = None
 
 
-def _check_upload(scan: Scan, profile: SensorProfile, what: str) -> None:
-    """Refuse an uploaded scan that contradicts the profile it is to calibrate (its beam
-    layout or its intensity units), exactly as ``/segment?sensor=`` refuses it: a version
-    fitted from another sensor's scan is published for good (an OS1-64 scan sent as a
-    VLP-32C's gave Q = 65535)."""
+def checked_scan(
+    scan: Scan, name: str, profile: SensorProfile, *, intensity_scale: float | None = None,
+    raw: IntensityEvidence | None = None,
+) -> tuple[Scan, RoutingDecision]:
+    """``scan`` with the intensities no sensor of ``profile`` can return masked, and the
+    decision for ``sensor=name``; NoMatchingProfile when the scan contradicts the profile's beam
+    layout or units (:func:`check_explicit`). ``raw``: the evidence of the scan's own
+    intensities, when the caller has it. What ``/segment?sensor=`` and every refit upload go
+    through, so a scan one accepts the other does too."""
+    raw = intensity_evidence(scan.intensity) if raw is None else raw
+    masked = mask_impossible_intensity(scan, intensity_limit(profile, intensity_scale), raw)
+    decision = check_explicit(masked, name, profile, intensity_scale=intensity_scale,
+                              evidence=raw if masked is scan else None)
+    return masked, decision
+
+
+def _checked_upload(scan: Scan, profile: SensorProfile, what: str) -> Scan:
+    """An uploaded scan, masked as :func:`checked_scan` masks it; refused when it contradicts
+    the profile it is to calibrate: a version fitted from another sensor's scan is published
+    for good (an OS1-64 scan sent as a VLP-32C's gave Q = 65535)."""
     try:
-        check_explicit(scan, profile.name, profile)
+        return checked_scan(scan, profile.name, profile)[0]
     except NoMatchingProfile as exc:
         raise NoMatchingProfile(f"{what} is not a scan of {profile.name}: {exc}",
                                 exc.candidates) from exc
@@ -98,11 +113,10 @@ def fit_refit(
     """The CPU-heavy half of a refit (nothing published; no service state, so it can run in
     a child process): ``modes`` / ``fused`` from (scan, labels) pairs in ``ontology`` and/or
     scan files ``items`` (streamed, see :meth:`LidarSegService.calibrate_fused`), ``q`` from
-    (ouster scan, labels, velodyne scan, labels) sets. A scan that contradicts its profile
-    (another beam layout, other intensity units) is refused (NoMatchingProfile, 422); then
-    intensities no sensor can return are masked, with each scan's own profile's limit."""
+    (ouster scan, labels, velodyne scan, labels) sets. Each scan goes through
+    :func:`checked_scan` with its own profile: its impossible intensities masked, refused
+    (NoMatchingProfile, 422) when it contradicts the profile."""
     profile = SensorProfile.model_validate_json(bases.base[PROFILE_FILE])
-    limit = profile.max_raw_intensity
     if kind == "q":
         if not sets:
             raise InvalidParameter(
@@ -111,18 +125,14 @@ def fit_refit(
             )
         assert bases.reference is not None, "a Q(r) refit needs the reference sensor's files"
         reference = SensorProfile.model_validate_json(bases.reference[PROFILE_FILE])
-        for i, (os_scan, _, vel_scan, _) in enumerate(sets, start=1):
-            _check_upload(os_scan, reference, f"set {i}, the Ouster scan")
-            _check_upload(vel_scan, profile, f"set {i}, the Velodyne scan")
-        quads = [(mask_impossible_intensity(os_scan, reference.max_raw_intensity), os_labels,
-                  mask_impossible_intensity(vel_scan, limit), vel_labels)
-                 for os_scan, os_labels, vel_scan, vel_labels in sets]
+        quads = [(_checked_upload(os_scan, reference, f"set {i}, the Ouster scan"), os_labels,
+                  _checked_upload(vel_scan, profile, f"set {i}, the Velodyne scan"), vel_labels)
+                 for i, (os_scan, os_labels, vel_scan, vel_labels) in enumerate(sets, start=1)]
         return refit_q(bases.base, bases.reference, quads)
     if not sets and not items:
         raise InvalidParameter("upload at least one pair of 'scan' and 'labels' parts")
-    for i, (scan, _) in enumerate(sets, start=1):
-        _check_upload(scan, profile, f"set {i}, the scan")
-    pairs = [(mask_impossible_intensity(scan, limit), labels) for scan, labels in sets]
+    pairs = [(_checked_upload(scan, profile, f"set {i}, the scan"), labels)
+             for i, (scan, labels) in enumerate(sets, start=1)]
     refit = refit_modes if kind == "modes" else refit_fused
     return refit(bases.base, pairs, ontology=ontology, items=items, mapper=mapper, cache=cache,
                  skip_bad=skip_bad, progress=progress)
@@ -181,11 +191,8 @@ class LidarSegService:
         else:
             seg = self.registry.get(sensor)
             # A scan that contradicts the named profile's beam layout or units is refused.
-            routed = mask_impossible_intensity(
-                scan, intensity_limit(seg.profile, intensity_scale), raw)
-            decision = check_explicit(routed, sensor, seg.profile,
-                                      intensity_scale=intensity_scale,
-                                      evidence=raw if routed is scan else None)
+            routed, decision = checked_scan(scan, sensor, seg.profile,
+                                            intensity_scale=intensity_scale, raw=raw)
         if decision.grid is not None and scan.grid is None:
             # e.g. an ouster-sdk (beam-major) frame
             scan = scan.with_grid(decision.grid, checked=decision.grid_checked)

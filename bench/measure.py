@@ -1,6 +1,7 @@
-"""How the benchmark measures: latency percentiles, ``Server-Timing`` stages, the CPU that
-other processes use during a phase (:class:`LoadMeter`) and the retries of disturbed phases
-(:class:`PhaseRunner`). Shared by :mod:`bench.run` and :mod:`bench.overload`.
+"""How the benchmark measures: latency percentiles, per-stage medians, the CPU that other
+processes use during a phase (:class:`LoadMeter`) and the retries of disturbed phases
+(:class:`PhaseRunner`). ``Server-Timing`` headers are read with the client's own parser,
+:func:`app.client.parse_server_timing`.
 """
 
 from __future__ import annotations
@@ -42,19 +43,6 @@ def percentiles(values_ms: list[float]) -> dict[str, float]:
         "min": round(float(a.min()), 3),
         "max": round(float(a.max()), 3),
     }
-
-
-def parse_server_timing(header: str) -> dict[str, float]:
-    """``"decode;dur=0.05, normals;dur=9.1"`` -> ``{"decode": 0.05, "normals": 9.1}`` (ms)."""
-    out: dict[str, float] = {}
-    for item in header.split(","):
-        name, *params = (p.strip() for p in item.split(";"))
-        for p in params:
-            key, _, value = p.partition("=")
-            if name and key == "dur":
-                with contextlib.suppress(ValueError):
-                    out[name] = float(value)
-    return out
 
 
 def median_stages(samples: list[dict[str, float]]) -> dict[str, float]:

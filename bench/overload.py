@@ -46,7 +46,7 @@ import httpx
 import numpy as np
 import psutil
 
-from bench.measure import parse_server_timing
+from app.client import parse_server_timing
 from bench.results_doc import lookup
 
 T = TypeVar("T")

@@ -81,6 +81,7 @@ import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
+from app.client import parse_server_timing  # noqa: E402
 from app.formats import decode_scan  # noqa: E402
 from app.pipeline.segmenter import PROFILE_FILE, Segmenter  # noqa: E402
 from app.profiles import SensorProfile  # noqa: E402
@@ -93,7 +94,6 @@ from bench.measure import (  # noqa: E402
     LoadMeter,
     PhaseRunner,
     median_stages,
-    parse_server_timing,
     percentiles,
 )
 from bench.targets import (  # noqa: E402

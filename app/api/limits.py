@@ -59,11 +59,12 @@ async def send_json_error(send: Send, status: int, message: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
-def unsupported_encoding(value: str | None) -> str | None:
-    """The first content coding of a ``Content-Encoding`` value that is not ``identity``."""
+def unsupported_encoding(value: str | None, allowed: tuple[str, ...] = ("identity",)) -> str | None:
+    """The first coding of a ``Content-Encoding`` (or, with ``allowed`` widened,
+    ``Transfer-Encoding``) value that is not in ``allowed``."""
     for token in (value or "").split(","):
         token = token.strip().lower()
-        if token and token != "identity":
+        if token and token not in allowed:
             return token
     return None
 
@@ -86,9 +87,8 @@ class BodyLimitMiddleware:
         coding = unsupported_encoding(",".join(headers.getlist("content-encoding")))
         # A transfer coding before "chunked" (e.g. "gzip, chunked") is a compressed body too:
         # the server only takes the chunks apart.
-        transfer = unsupported_encoding(",".join(
-            t for t in ",".join(headers.getlist("transfer-encoding")).split(",")
-            if t.strip().lower() != "chunked"))
+        transfer = unsupported_encoding(",".join(headers.getlist("transfer-encoding")),
+                                        ("chunked",))
         if coding is not None or transfer is not None:
             count_error("unsupported_media_type")
             which = "Content-Encoding" if coding is not None else "Transfer-Encoding"

@@ -217,7 +217,7 @@ class ProcessPipeline:
         self.settings = settings
         self.slots = slots
         self.on_free = on_free
-        self._ctx: ForkServerContext = _forkserver_context()
+        self._ctx: ForkServerContext = forkserver_context()
         self._slots = [_Slot(i) for i in range(slots)]
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closing = False
@@ -415,7 +415,7 @@ _CONTEXT_LOCK = threading.Lock()
 _CONTEXT: ForkServerContext | None = None
 
 
-def _forkserver_context() -> ForkServerContext:
+def forkserver_context() -> ForkServerContext:
     """One forkserver per server process, with the pipeline imported before any fork."""
     global _CONTEXT
     with _CONTEXT_LOCK:

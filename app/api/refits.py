@@ -8,7 +8,7 @@ example (92 s of fitting) kept it waiting up to 895 ms, long enough for a livene
 restart a healthy worker.
 
 So a refit runs in a child process forked from the pipeline's forkserver
-(:func:`app.api.pipeline._forkserver_context`). The child gets the raw uploads and the files of
+(:func:`app.api.pipeline.forkserver_context`). The child gets the raw uploads and the files of
 the version the refit starts from (:class:`RefitJob`, plain bytes). It decodes them, checks
 each label file against its scan, and fits (:func:`app.service.fit_refit`). It then sends the
 fitted version back over a pipe; the worker publishes it.
@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from anyio import to_thread
 
+from app.api.pipeline import forkserver_context
 from app.config import Settings
 from app.errors import LidarSegError
 from app.fitting.profile_fit import FittedVersion
@@ -139,9 +140,7 @@ async def refit(settings: Settings, job: RefitJob) -> FittedVersion:
     """Run ``job`` where it cannot stall the event loop (see the module docstring)."""
     if settings.pipeline == "thread":
         return await to_thread.run_sync(run_refit_job, job)
-    from app.api.pipeline import _forkserver_context
-
-    ctx = _forkserver_context()
+    ctx = forkserver_context()
     receive, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(send, job), name="lidarseg-refit", daemon=True)
     await to_thread.run_sync(proc.start)

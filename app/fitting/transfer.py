@@ -17,24 +17,9 @@ import numpy.typing as npt
 import yaml
 
 from app.errors import BadInput, InvalidParameter
+from app.pipeline.geometry import quaternion_to_rotation
 
 F64 = npt.NDArray[np.float64]
-
-
-def quaternion_to_rotation(w: float, x: float, y: float, z: float) -> F64:
-    """(3, 3) f64 rotation matrix of the (normalised) quaternion ``w + xi + yj + zk``."""
-    q = np.array([w, x, y, z], dtype=np.float64)
-    norm = float(np.linalg.norm(q))
-    if not np.isfinite(norm) or norm < 1e-12:
-        raise BadInput("the rotation quaternion must be finite and non-zero")
-    w, x, y, z = q / norm
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def load_rigid_transform(path: str | Path) -> tuple[F64, F64]:

@@ -261,12 +261,11 @@ def _in_sensor_frame(xyz: np.ndarray, viewpoint: Sequence[float]) -> np.ndarray:
             f"the PCD VIEWPOINT quaternion (qw qx qy qz) has norm {norm:.3g}, not 1; write the "
             "sensor's orientation as a unit quaternion (identity: 1 0 0 0)"
         )
-    w, x, y, z = q / norm
-    rot = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    # Imported here: the decoders stay free of the pipeline's imports (only a cloud written in
+    # another frame needs it).
+    from app.pipeline.geometry import quaternion_to_rotation
+
+    rot = quaternion_to_rotation(*q)
     # Row vectors: (p - t) R is Rᵀ (p - t) for each point.
     out = ((xyz.astype(np.float64) - t) @ rot).astype(np.float32)
     # (0, 0, 0) is a no-return by this service's convention, whatever the frame: kept.

@@ -60,7 +60,7 @@ def _slot_with_a_failing_npy_decoder(conn: Connection, settings: Settings, index
 @pytest.fixture
 def failing_npy_in_children(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """Pipeline children that run :func:`_slot_with_a_failing_npy_decoder`."""
-    monkeypatch.setattr(pipeline_module, "_forkserver_context",
+    monkeypatch.setattr(pipeline_module, "forkserver_context",
                         lambda: multiprocessing.get_context("spawn"))
     monkeypatch.setattr(slot_module, "slot_main", _slot_with_a_failing_npy_decoder)
     yield
@@ -182,7 +182,7 @@ def test_answers_through_shared_memory_and_the_pipe_equal_the_in_process_ones(
     with TestClient(create_app(settings)) as c:
         assert c.app.state.pipeline.status()["shared_memory"] is True  # type: ignore[attr-defined]
         assert _answers(c, bodies) == expected
-    monkeypatch.setattr(pipeline_module, "_forkserver_context",
+    monkeypatch.setattr(pipeline_module, "forkserver_context",
                         lambda: multiprocessing.get_context("spawn"))
     monkeypatch.setattr(slot_module, "slot_main", _slot_with_small_shared_memory)
     with TestClient(create_app(settings)) as c:

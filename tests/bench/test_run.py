@@ -16,6 +16,7 @@ import numpy as np
 import psutil
 import pytest
 
+from app.client import parse_server_timing
 from app.config import Settings
 from app.formats import decode_scan
 from app.pipeline.segmenter import PROFILE_FILE
@@ -27,7 +28,6 @@ from bench.measure import (
     LoadMeter,
     PhaseRunner,
     median_stages,
-    parse_server_timing,
     percentiles,
 )
 from bench.reference import ReferenceWorkload

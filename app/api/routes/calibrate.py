@@ -3,7 +3,8 @@
 Uploads are multipart forms. Parts are parsed by starlette's multipart parser with a per-part
 byte limit enforced while the part streams in; file parts spool to temporary files that are
 closed (and so deleted) when the request ends, whatever happens. Decoding and the fit itself
-run in the threadpool: a refit takes seconds and ``/segment`` must keep answering meanwhile.
+run in a child process (:mod:`app.api.refits`): a refit takes seconds to minutes, and the
+worker must keep answering meanwhile.
 """
 
 from __future__ import annotations

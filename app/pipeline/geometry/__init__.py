@@ -18,7 +18,7 @@ Normal estimators (:func:`estimate_normals` picks one):
 The package, one module per concept:
 
 * :mod:`~app.pipeline.geometry.points`: ranges, beam vectors, :func:`prepare_points`,
-  :func:`take_rows`, ``cos α`` and the geometric α;
+  :func:`take_rows`, ``cos α``, the geometric α and :func:`quaternion_to_rotation`;
 * :mod:`~app.pipeline.geometry.stagger`: destagger shifts of Ouster range images
   (:func:`stagger_shifts`, :class:`StaggerCache`);
 * :mod:`~app.pipeline.geometry.organised`: range-image normals (:func:`organised_normals`;
@@ -50,6 +50,7 @@ from app.pipeline.geometry.points import (
     cos_incidence,
     geometric_alpha,
     prepare_points,
+    quaternion_to_rotation,
     ranges,
     take_rows,
 )
@@ -90,6 +91,7 @@ __all__ = [
     "organised_normals",
     "prepare_points",
     "projected_normals",
+    "quaternion_to_rotation",
     "ranges",
     "ring_projection",
     "ring_ranks",

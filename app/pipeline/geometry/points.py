@@ -1,4 +1,5 @@
-"""Per-point geometry before any neighbourhood: ranges, beam vectors, angle of incidence.
+"""Per-point geometry before any neighbourhood: ranges, beam vectors, angle of incidence, and
+the rotation of a quaternion (sensor poses: a PCD VIEWPOINT, a transform between sensors).
 
 Vectorised numpy and the compiled per-point pass of :mod:`app.pipeline.kernels.points`, on
 float32. ``l = p / R`` is the unit beam vector; normals are oriented towards the sensor
@@ -177,3 +178,19 @@ def geometric_alpha(normals: F32, l: F32) -> F32:  # noqa: E741
         (N,) float32 radians in [0, π/2] (π/2 where a vector is zero).
     """
     return np.arccos(cos_incidence(normals, l)).astype(np.float32, copy=False)
+
+
+def quaternion_to_rotation(w: float, x: float, y: float, z: float) -> npt.NDArray[np.float64]:
+    """(3, 3) f64 rotation matrix of the (normalised) quaternion ``w + xi + yj + zk``."""
+    q = np.array([w, x, y, z], dtype=np.float64)
+    norm = float(np.linalg.norm(q))
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise BadInput("the rotation quaternion must be finite and non-zero")
+    w, x, y, z = q / norm
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
