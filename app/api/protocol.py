@@ -17,7 +17,10 @@ EMFILE. :class:`LimitedHttpToolsProtocol` adds, per worker process:
 * at most ``LIDARSEG_MAX_CONNECTIONS`` open connections (by default 1,000 and never within 64
   of the process's file limit, so the store, the logs and the pipeline keep file descriptors):
   a new connection beyond it closes the open connection that has waited longest for a request
-  head (idle keep-alive or slowloris), else it is refused with 503 and closed.
+  head (idle keep-alive or slowloris), else it is refused with 503 and closed;
+* a request the HTTP parser cannot read (a bad request line, header or chunk framing) is
+  answered 400 ``{"error"}`` like every other refusal, not uvicorn's plain-text
+  "Invalid HTTP request received.", and closed.
 
 The subclass hooks uvicorn's parser callbacks (``on_url``, ``on_header``,
 ``on_headers_complete``, ``on_body``, ``on_message_complete``, ``on_response_complete``);
@@ -43,7 +46,7 @@ log = logging.getLogger("lidarseg.connections")
 FD_RESERVE = 64
 DEFAULT_MAX_CONNECTIONS = 1000
 
-_REASONS = {408: b"Request Timeout", 431: b"Request Header Fields Too Large",
+_REASONS = {400: b"Bad Request", 408: b"Request Timeout", 431: b"Request Header Fields Too Large",
             503: b"Service Unavailable"}
 
 
@@ -183,6 +186,12 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
         # A single huge header line is buffered by the parser until it ends: count raw bytes.
         if self._in_head and self._head_raw > self._limits.max_header_bytes:
             self._too_large()
+
+    def send_400_response(self, msg: str) -> None:
+        """uvicorn's answer to a request its parser refuses (the parser's state is lost, so the
+        connection is closed), in the service's error shape."""
+        self._refuse(400, "the request is not valid HTTP/1.1 (its request line, a header or "
+                          "the chunked framing is malformed); check the client")
 
     def _too_large(self) -> None:
         self._refuse(431, f"the request head exceeds {self._limits.max_header_bytes} bytes or "

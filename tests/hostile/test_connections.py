@@ -6,6 +6,7 @@ attack is bounded (a few hundred sockets, a few MiB, a few seconds) and goes to 
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -161,6 +162,37 @@ def test_a_transfer_coding_before_chunked_is_refused(limited_server: Server) -> 
         assert b" 415 " in _read_status(s)
     finally:
         s.close()
+
+
+def _read_until_closed(s: socket.socket) -> bytes:
+    s.settimeout(10)
+    data = b""
+    while chunk := s.recv(4096):
+        data += chunk
+    return data
+
+
+@pytest.mark.parametrize("request_bytes", [
+    b"GARBAGE\r\n\r\n",  # no method, target or version
+    b"GET /healthz HTTP/1.1\r\nHost: x\r\nBad Header\r\n\r\n",  # a header without ':'
+    b"POST /segment HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+    b"Transfer-Encoding: chunked\r\n\r\nzz\r\n",  # a chunk size that is not hex
+], ids=["request-line", "header", "chunk-size"])
+def test_malformed_http_gets_a_json_400_and_a_close(limited_server: Server,
+                                                    request_bytes: bytes) -> None:
+    """uvicorn answered these in plain text ("Invalid HTTP request received.")."""
+    s = _connect(limited_server)
+    try:
+        s.sendall(request_bytes)
+        answer = _read_until_closed(s)  # returns: the server closed the connection
+    finally:
+        s.close()
+    head, _, body = answer.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 400 ")
+    assert b"content-type: application/json" in head.lower()
+    assert b"connection: close" in head.lower()
+    assert "not valid HTTP/1.1" in json.loads(body)["error"]
+    assert httpx.get(limited_server.url + "/healthz").status_code == 200
 
 
 def test_a_client_that_leaves_mid_body_is_not_a_server_error(limited_server: Server) -> None:
