@@ -42,6 +42,7 @@ from app.pipeline.segmenter import (
 from app.profiles import EgoBox, SensorProfile
 from app.registry import ProfileRegistry
 from app.scan import IntensityEvidence, Scan, intensity_evidence, mask_impossible_intensity
+from app.sensors.layout import BeamLayout
 from app.store import ModelStore, parse_version
 
 Labels = np.ndarray
@@ -136,6 +137,44 @@ def fit_refit(
     refit = refit_modes if kind == "modes" else refit_fused
     return refit(bases.base, pairs, ontology=ontology, items=items, mapper=mapper, cache=cache,
                  skip_bad=skip_bad, progress=progress)
+
+
+@dataclass(frozen=True)
+class ProfilePlan:
+    """A checked registration (:meth:`LidarSegService.plan_profile`), as plain data: the new
+    profile's name, its base (name, version, files), the new sensor's layout, the metadata or
+    calibration file it came from (file name, bytes), and the reference sensor's profile when
+    Q(r) is to be fitted on paired scans."""
+
+    name: str
+    base: str
+    base_version: int
+    base_files: dict[str, bytes]
+    layout: BeamLayout
+    source: tuple[str, bytes]
+    reference: SensorProfile | None = None
+
+
+def fit_profile(
+    plan: ProfilePlan, pairs: Sequence[tuple[Scan, Labels, Scan, Labels]] = ()
+) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """The files and report of ``plan``'s version 1 (nothing published; no service state, so
+    it can run in a child process). Each pair's scans go through :func:`checked_scan` with
+    their own sensor's profile (the reference's, the new one's), as a Q(r) refit's do: a scan
+    of a third sensor is refused (NoMatchingProfile, 422) rather than fitted."""
+    from app.sensors.onboarding import build_profile_files, derived_profile
+
+    checked = list(pairs)
+    if pairs:
+        assert plan.reference is not None, "paired scans need the reference sensor's profile"
+        new = derived_profile(plan.name, plan.base, plan.base_files, plan.layout)
+        checked = [(_checked_upload(ref_scan, plan.reference, f"set {i}, the reference scan"),
+                    ref_labels, _checked_upload(new_scan, new, f"set {i}, the new sensor's scan"),
+                    new_labels)
+                   for i, (ref_scan, ref_labels, new_scan, new_labels) in enumerate(pairs, 1)]
+    return build_profile_files(plan.name, plan.base, plan.base_version, plan.base_files,
+                               plan.layout, source_file=plan.source, pairs=checked,
+                               reference=plan.reference)
 
 
 class LidarSegService:
@@ -375,10 +414,24 @@ class LidarSegService:
         (reference scan, labels, new sensor's scan, labels) sets of the same scenes, the
         reference being ``base``'s reference profile (or ``base``); Q(r) is fitted on them
         instead of the default. Raises Conflict (409) for an existing name, InvalidParameter
-        (422) for bad metadata, a bad name or base, or pairs that give no fit; the store is
-        unchanged then.
+        (422) for bad metadata, a bad name or base, or pairs that give no fit, and
+        NoMatchingProfile (422) for a pair's scan of another sensor; the store is unchanged
+        then. The three steps (:meth:`plan_profile`, :func:`fit_profile`,
+        :meth:`publish_profile`) are what ``POST /profiles`` runs, the fit in a child process.
         """
-        from app.sensors.onboarding import CALIBRATION_FILE, METADATA_FILE, build_profile_files
+        plan = self.plan_profile(name, base, ouster_metadata=ouster_metadata,
+                                 velodyne_calibration=velodyne_calibration,
+                                 with_pairs=bool(pairs))
+        files, report = fit_profile(plan, pairs)
+        return self.publish_profile(plan, files, report)
+
+    def plan_profile(
+        self, name: str, base: str, *, ouster_metadata: Any = None,
+        velodyne_calibration: str | bytes | None = None, with_pairs: bool = False,
+    ) -> ProfilePlan:
+        """Everything a registration is built from, checked (the errors of
+        :meth:`create_profile`, except the pairs'); cheap: metadata parsing and file reads."""
+        from app.sensors.onboarding import CALIBRATION_FILE, METADATA_FILE
         from app.store import PROFILE_NAME
 
         if not isinstance(name, str) or not PROFILE_NAME.fullmatch(name):
@@ -421,15 +474,19 @@ class LidarSegService:
                    else velodyne_calibration.encode())
             source = (CALIBRATION_FILE, raw)
         reference = None
-        if pairs:
+        if with_pairs:
             ref_name = (SensorProfile.model_validate_json(base_files[PROFILE_FILE])
                         .reference_profile or base)
             reference = SensorProfile.model_validate_json(
                 self._base_files(ref_name)[PROFILE_FILE])
-        files, report = build_profile_files(name, base, base_version, base_files, layout,
-                                            source_file=source, pairs=pairs, reference=reference)
-        version = self.store.publish(name, files, activate=True, new_profile=True)
+        return ProfilePlan(name, base, base_version, base_files, layout, source, reference)
+
+    def publish_profile(self, plan: ProfilePlan, files: dict[str, bytes],
+                        report: dict[str, Any]) -> dict[str, Any]:
+        """Publish version 1 of ``plan``'s profile, active (Conflict if the name was taken
+        meanwhile), and the answer of :meth:`create_profile`."""
+        version = self.store.publish(plan.name, files, activate=True, new_profile=True)
         self.registry.refresh()
-        return {"sensor": name, "version": version, "active": True, "from": base,
-                "base_version": base_version, "layout": layout.model_dump(mode="json"),
-                "report": report}
+        return {"sensor": plan.name, "version": version, "active": True, "from": plan.base,
+                "base_version": plan.base_version,
+                "layout": plan.layout.model_dump(mode="json"), "report": report}

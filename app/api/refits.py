@@ -1,5 +1,5 @@
-"""Where /calibrate's CPU work runs: one child process per refit, so that a refit cannot stall
-the event loop.
+"""Where /calibrate's (and ``POST /profiles``' paired-scan) CPU work runs: one child process
+per fit, so that a fit cannot stall the event loop.
 
 Measured (session 7's audit, one worker): with the uploads' decoding and the fit in the
 worker's threadpool, both held the GIL for long stretches. A 41 MiB ascii PLY sent to
@@ -18,6 +18,10 @@ fitted version back over a pipe; the worker publishes it.
 * The child ends with its job, so the fit's memory goes with it.
 * A request that is cancelled (the server shutting down) kills its child.
 
+A registration with paired scans (:class:`ProfileJob`) runs the same way: the child decodes the
+pairs, checks each scan against its sensor and fits the new profile's Q(r)
+(:func:`app.service.fit_profile`); the worker publishes version 1.
+
 With ``LIDARSEG_PIPELINE=thread`` (tests, embedding) the same function runs in the threadpool.
 """
 
@@ -25,10 +29,10 @@ from __future__ import annotations
 
 import logging
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from anyio import to_thread
@@ -39,7 +43,7 @@ from app.errors import LidarSegError
 from app.fitting.profile_fit import FittedVersion
 from app.formats import decode_labels, decode_scan
 from app.scan import Scan
-from app.service import RefitBases, RefitKind, fit_refit
+from app.service import ProfilePlan, RefitBases, RefitKind, fit_profile, fit_refit
 
 log = logging.getLogger("lidarseg.refit")
 
@@ -67,6 +71,22 @@ class RefitJob:
     max_points: int
     ontology: str = "rellis"
     request_id: str = field(default="", compare=False)
+
+
+@dataclass(frozen=True)
+class ProfileJob:
+    """A registration with paired scans, as plain data: the checked plan, and per set one
+    :data:`RawPart` per name of ``names`` (reference scan, labels, new scan, labels)."""
+
+    plan: ProfilePlan
+    raw: list[list[RawPart]]
+    names: tuple[str, ...]
+    max_points: int
+    request_id: str = field(default="", compare=False)
+
+
+Job = TypeVar("Job", RefitJob, ProfileJob)
+Result = TypeVar("Result")
 
 
 def _with_context(exc: LidarSegError, where: str) -> LidarSegError:
@@ -108,12 +128,18 @@ def run_refit_job(job: RefitJob) -> FittedVersion:
     return fit_refit(job.kind, job.bases, sets, ontology=job.ontology)
 
 
-def _child(conn: Connection, job: RefitJob) -> None:
-    """The refit process: run the job, send ("ok", fitted) / ("error", domain error) /
+def run_profile_job(job: ProfileJob) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """Decode the pairs and build the new profile's files and report."""
+    sets = decode_sets(job.raw, job.names, job.max_points)
+    return fit_profile(job.plan, [(s[0], s[1], s[2], s[3]) for s in sets])
+
+
+def _child(conn: Connection, run: Callable[[Job], Any], job: Job) -> None:
+    """The fit's process: ``run(job)``, send ("ok", result) / ("error", domain error) /
     ("crash", one line) back."""
     result: tuple[str, Any]
     try:
-        result = ("ok", run_refit_job(job))
+        result = ("ok", run(job))
     except LidarSegError as exc:
         result = ("error", exc)
     except BaseException as exc:
@@ -137,12 +163,26 @@ def _wait(conn: Connection) -> tuple[str, Any]:
 
 
 async def refit(settings: Settings, job: RefitJob) -> FittedVersion:
-    """Run ``job`` where it cannot stall the event loop (see the module docstring)."""
+    """Run a refit where it cannot stall the event loop (see the module docstring)."""
+    fitted = await _off_loop(settings, run_refit_job, job)
+    assert isinstance(fitted, FittedVersion)
+    return fitted
+
+
+async def register(settings: Settings, job: ProfileJob) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """Build a registration with paired scans where it cannot stall the event loop."""
+    files, report = await _off_loop(settings, run_profile_job, job)
+    return files, report
+
+
+async def _off_loop(settings: Settings, run: Callable[[Job], Result], job: Job) -> Result:
+    """``run(job)`` in a child process (in the threadpool with LIDARSEG_PIPELINE=thread)."""
     if settings.pipeline == "thread":
-        return await to_thread.run_sync(run_refit_job, job)
+        return await to_thread.run_sync(run, job)
     ctx = forkserver_context()
     receive, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(send, job), name="lidarseg-refit", daemon=True)
+    proc = ctx.Process(target=_child, args=(send, run, job), name="lidarseg-refit",
+                       daemon=True)
     await to_thread.run_sync(proc.start)
     send.close()
     try:
@@ -153,7 +193,6 @@ async def refit(settings: Settings, job: RefitJob) -> FittedVersion:
         await to_thread.run_sync(proc.join, 5.0)
         receive.close()
     if kind == "ok":
-        assert isinstance(value, FittedVersion)
         return value
     if kind == "error" and isinstance(value, LidarSegError):
         raise value

@@ -114,32 +114,11 @@ def _fitted_q(reference: SensorProfile, profile: SensorProfile, pairs: Sequence[
     return fitter.q_, note, fitter.report_
 
 
-def build_profile_files(
-    name: str,
-    base_name: str,
-    base_version: int,
-    base_files: dict[str, bytes],
-    layout: BeamLayout,
-    *,
-    source_file: tuple[str, bytes] | None = None,
-    pairs: Sequence[PairedScans] = (),
-    reference: SensorProfile | None = None,
-) -> tuple[dict[str, bytes], dict[str, Any]]:
-    """Files of version 1 of profile ``name`` and its report (see the module docstring).
-
-    Args:
-        name: the new profile's name. base_name, base_version, base_files: the base profile's
-            active version (filename -> bytes, checksums verified by the store).
-        layout: the new sensor's layout.
-        source_file: (file name, bytes) of the metadata / calibration it came from.
-        pairs: labelled paired scans (reference sensor first, see :data:`PairedScans`); when
-            given, Q(r) is fitted on them instead of the default.
-        reference: the profile of the reference scale (the base's ``reference_profile``, or
-            the base itself); required with ``pairs``.
-    Raises:
-        InvalidParameter: the base is of another sensor family, the pairs give no fit, or the
-            result does not load.
-    """
+def derived_profile(name: str, base_name: str, base_files: dict[str, bytes],
+                    layout: BeamLayout) -> SensorProfile:
+    """The profile of a new sensor ``name`` with ``layout``, inheriting ``base_name``'s
+    settings (the base's files: filename -> bytes). Raises InvalidParameter when the base is
+    of another sensor family."""
     base = SensorProfile.model_validate_json(base_files[PROFILE_FILE])
     base_family = family_of(base_name, base)
     if base_family != layout.family:
@@ -169,7 +148,37 @@ def build_profile_files(
                           max_raw_intensity=65535.0)
     else:
         update["grids"] = ()
-    profile = SensorProfile.model_validate(base.model_dump() | update)
+    return SensorProfile.model_validate(base.model_dump() | update)
+
+
+def build_profile_files(
+    name: str,
+    base_name: str,
+    base_version: int,
+    base_files: dict[str, bytes],
+    layout: BeamLayout,
+    *,
+    source_file: tuple[str, bytes] | None = None,
+    pairs: Sequence[PairedScans] = (),
+    reference: SensorProfile | None = None,
+) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """Files of version 1 of profile ``name`` and its report (see the module docstring).
+
+    Args:
+        name: the new profile's name. base_name, base_version, base_files: the base profile's
+            active version (filename -> bytes, checksums verified by the store).
+        layout: the new sensor's layout.
+        source_file: (file name, bytes) of the metadata / calibration it came from.
+        pairs: labelled paired scans (reference sensor first, see :data:`PairedScans`); when
+            given, Q(r) is fitted on them instead of the default.
+        reference: the profile of the reference scale (the base's ``reference_profile``, or
+            the base itself); required with ``pairs``.
+    Raises:
+        InvalidParameter: the base is of another sensor family, the pairs give no fit, or the
+            result does not load.
+    """
+    base = SensorProfile.model_validate_json(base_files[PROFILE_FILE])
+    profile = derived_profile(name, base_name, base_files, layout)
     fit_report: dict[str, Any] | None = None
     if pairs:
         if reference is None or reference.name != profile.reference_profile:

@@ -1,10 +1,11 @@
-"""/calibrate refits against a real server process: the fit runs in a child process of its
-own (app.api.refits), so the worker's event loop keeps answering; a bad upload found there
-still comes back as the same one-sentence 4xx, a scan of another sensor is refused, and
-concurrent activations each answer their own change."""
+"""/calibrate refits and registrations with paired scans against a real server process: the
+fit runs in a child process of its own (app.api.refits), so the worker's event loop keeps
+answering; a bad upload found there still comes back as the same one-sentence 4xx, a scan of
+another sensor is refused, and concurrent activations each answer their own change."""
 
 from __future__ import annotations
 
+import json
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,6 +16,7 @@ import pytest
 
 from app.store import CHECKSUMS, ModelStore
 from tests.api.helpers import OUSTER, TOKEN, VELODYNE, kitti_bytes
+from tests.conftest import DATA_DIR, require
 from tests.hostile.helpers import OCTET
 from tests.hostile.servers import HealthProbe, Server, start_limited, stop_server
 from tests.simulator import SimulatedScan
@@ -106,6 +108,58 @@ def test_a_scan_of_another_sensor_is_refused_before_anything_is_published(
     assert r.json()["error"].startswith(f"set 1, the scan is not a scan of {VELODYNE}: ")
     assert r.json()["candidates"]
     assert _versions(refit_server, VELODYNE) == before
+
+
+VLP32C_YAML = DATA_DIR / "velodyne-calibration" / "VeloView-VLP-32C.yaml"
+
+
+def _registration(name: str, reference: SimulatedScan,
+                  new: SimulatedScan) -> list[tuple[str, tuple[str, bytes, str]]]:
+    """``POST /profiles`` multipart: a VLP-32C from VeloView's YAML, inheriting the VLP-32C
+    profile, with one labelled pair (``reference``: the Ouster reference's scan)."""
+    meta = json.dumps({"name": name, "from": VELODYNE,
+                       "velodyne_calibration": VLP32C_YAML.read_text()}).encode()
+    return [("metadata", ("metadata.json", meta, "application/json")),
+            ("ouster_scan", ("os.bin", kitti_bytes(reference.scan), OCTET)),
+            ("ouster_labels", ("os.label", reference.labels.astype("<u4").tobytes(), OCTET)),
+            ("velodyne_scan", ("vel.bin", kitti_bytes(new.scan), OCTET)),
+            ("velodyne_labels", ("vel.label", new.labels.astype("<u4").tobytes(), OCTET))]
+
+
+def test_a_registration_with_pairs_fits_outside_the_worker(
+    refit_server: Server, sim_fit: SimulatedScan, sim_velodyne: SimulatedScan
+) -> None:
+    """Before, the pairs were decoded and Q(r) fitted in the worker's threadpool."""
+    require(VLP32C_YAML)
+    own0, reaped0 = _cpu(refit_server.proc.pid)
+    with HealthProbe(refit_server.url) as probe:
+        r = httpx.post(refit_server.url + "/profiles", headers=ADMIN, timeout=300,
+                       files=_registration("vlp32c-paired", sim_fit, sim_velodyne))
+    assert r.status_code == 201, r.text
+    assert r.json()["report"]["intensity"]["source"] == "paired scans"
+    assert _versions(refit_server, "vlp32c-paired") == [1]
+    own1, reaped1 = _cpu(refit_server.proc.pid)
+    # A finished child decoded the pairs and fitted (0.13 s measured; none before). The
+    # worker's own share (0.19 s) is the multipart parsing, which the refits share.
+    assert reaped1 - reaped0 >= 0.05, (own1 - own0, reaped1 - reaped0)
+    assert not probe.failures and probe.worst_ms < HEALTH_BOUND_MS, probe.latencies_ms
+
+
+@pytest.mark.parametrize("swap", ["new", "reference"])
+def test_a_registration_pair_of_another_sensor_is_refused(
+    refit_server: Server, sim_fit: SimulatedScan, sim_velodyne: SimulatedScan, swap: str
+) -> None:
+    """An OS1-like scan as the new VLP-32C's (or the reverse) is refused, nothing registered;
+    before, the new sensor's scan was fitted whatever it was."""
+    require(VLP32C_YAML)
+    name = f"vlp32c-wrong-{swap}"
+    reference, new = (sim_fit, sim_fit) if swap == "new" else (sim_velodyne, sim_velodyne)
+    r = httpx.post(refit_server.url + "/profiles", headers=ADMIN, timeout=300,
+                   files=_registration(name, reference, new))
+    assert r.status_code == 422, r.text
+    which = "the new sensor's scan" if swap == "new" else "the reference scan"
+    assert r.json()["error"].startswith(f"set 1, {which} is not a scan of ")
+    assert httpx.get(f"{refit_server.url}/profiles/{name}").status_code == 404
 
 
 def test_concurrent_activations_each_answer_their_own_version(refit_server: Server) -> None:

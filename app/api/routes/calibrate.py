@@ -24,7 +24,7 @@ from app.api import SafeJSONResponse, refits
 from app.api.deps import AdminDep, ServiceDep
 from app.api.limits import describe_bytes
 from app.api.metrics import show_profiles
-from app.api.refits import RawPart, RefitJob, decode_sets
+from app.api.refits import RawPart, RefitJob
 from app.api.routes.segment import OCTET, media_type_of
 from app.api.schemas import (
     FusedRefit,
@@ -186,14 +186,6 @@ async def form_parts(form: FormData, names: Sequence[str]) -> list[list[RawPart]
             row.append((_display_name(upload), media, await upload.read()))
         raw.append(row)
     return raw
-
-
-async def form_sets(form: FormData, names: Sequence[str], max_points: int) -> list[tuple[Any, ...]]:
-    """The decoded sets of ``names`` parts of a parsed form (see
-    :func:`app.api.refits.decode_sets`); the caller closes the form. Decoding runs in the
-    threadpool."""
-    raw = await form_parts(form, names)
-    return await run_in_threadpool(decode_sets, raw, names, max_points)
 
 
 async def _refit(

@@ -3,7 +3,8 @@
 ``POST /profiles`` takes the registration as JSON, or as multipart: a ``metadata`` part (that
 JSON as a file) followed by labelled paired scans in ``/calibrate/q``'s parts, parsed with the
 calibration uploads' per-part limits and spooling (:mod:`app.api.routes.calibrate`); the new
-profile's Q(r) is then fitted on them (:mod:`app.sensors.onboarding`).
+profile's Q(r) is then fitted on them (:mod:`app.sensors.onboarding`) in a child process, as a
+refit is (:mod:`app.api.refits`), so a large upload cannot stall the worker.
 
 Names and versions come from the URL: they are handed to the service, whose store accepts only
 ``[a-z0-9][a-z0-9-]*`` names and positive integer versions, so nothing here can reach a path
@@ -12,6 +13,7 @@ outside the model store (``..``, ``%2F``, ``1.5``, ``-1`` are all refused with 4
 
 from __future__ import annotations
 
+import functools
 import json
 from typing import Annotated, Any
 
@@ -19,15 +21,16 @@ from fastapi import APIRouter, Path, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import FormData, UploadFile
 
-from app.api import SafeJSONResponse
+from app.api import SafeJSONResponse, refits
 from app.api.deps import AdminDep, ServiceDep
 from app.api.metrics import show_profiles
-from app.api.routes.calibrate import Q_PARTS, form_sets, read_form
+from app.api.refits import ProfileJob, RawPart
+from app.api.routes.calibrate import Q_PARTS, form_parts, read_form
 from app.api.routes.segment import media_type_of
 from app.api.schemas import ActivateResult, ProfileList, error_responses, multipart_request_body
 from app.errors import BadInput, InvalidParameter, PayloadTooLarge
 from app.sensors.documents import check_nesting
-from app.service import LidarSegService
+from app.service import LidarSegService, fit_profile
 from app.store import parse_version
 
 router = APIRouter(prefix="/profiles", tags=["profiles"])
@@ -105,11 +108,11 @@ def _registration_doc(body: bytes) -> dict[str, Any]:
 
 async def _registration_with_pairs(
     request: Request, service: LidarSegService
-) -> tuple[dict[str, Any], list[tuple[Any, ...]]]:
+) -> tuple[dict[str, Any], list[list[RawPart]]]:
     """A multipart registration: the ``metadata`` part (the JSON body, as a file), then sets
     of :data:`~app.api.routes.calibrate.Q_PARTS` (reference sensor as ``ouster_*``, the new
-    sensor as ``velodyne_*``, as ``/calibrate/q`` takes them). Parts are parsed, limited and
-    decoded as every calibration upload is (:mod:`app.api.routes.calibrate`)."""
+    sensor as ``velodyne_*``, as ``/calibrate/q`` takes them), not decoded. Parts are parsed
+    and limited as every calibration upload is (:mod:`app.api.routes.calibrate`)."""
     settings = service.settings
     form = await read_form(request, settings.max_part_bytes)
     try:
@@ -125,10 +128,10 @@ async def _registration_with_pairs(
             raise PayloadTooLarge("a registration's metadata part is at most 2 MiB")
         doc = _registration_doc(body)
         rest = FormData([(k, v) for k, v in items if k != "metadata"])
-        sets = await form_sets(rest, Q_PARTS, settings.max_points)
+        raw = await form_parts(rest, Q_PARTS)
     finally:
         await form.close()  # closes (and so deletes) the spooled temporary files
-    return doc, sets
+    return doc, raw
 
 
 _REGISTRATION_PARTS = multipart_request_body(("metadata", *Q_PARTS))["requestBody"]["content"]
@@ -144,17 +147,22 @@ _REGISTRATION_PARTS = multipart_request_body(("metadata", *Q_PARTS))["requestBod
                  **_REGISTRATION_PARTS}}},
              responses=error_responses(400, 401, 403, 409, 413, 415, 422, 503, 507))
 async def create_profile(request: Request, service: ServiceDep) -> dict[str, Any]:
-    sets: list[tuple[Any, ...]] = []
+    raw: list[list[RawPart]] = []
     if media_type_of(request.headers.get("content-type")) == "multipart/form-data":
-        doc, sets = await _registration_with_pairs(request, service)
+        doc, raw = await _registration_with_pairs(request, service)
     else:
         doc = await _registration(request)
-    result: dict[str, Any] = await run_in_threadpool(
-        service.create_profile, doc["name"], doc["from"],
+    plan = await run_in_threadpool(functools.partial(
+        service.plan_profile, doc["name"], doc["from"],
         ouster_metadata=doc.get("ouster_metadata"),
-        velodyne_calibration=doc.get("velodyne_calibration"),
-        pairs=[(s[0], s[1], s[2], s[3]) for s in sets],
-    )
+        velodyne_calibration=doc.get("velodyne_calibration"), with_pairs=bool(raw)))
+    if raw:
+        job = ProfileJob(plan, raw, Q_PARTS, service.settings.max_points,
+                         str(getattr(request.state, "request_id", "") or ""))
+        files, report = await refits.register(service.settings, job)
+    else:
+        files, report = await run_in_threadpool(fit_profile, plan)
+    result = await run_in_threadpool(service.publish_profile, plan, files, report)
     show_profiles({n: s.version for n, s in service.registry.serving().items()})
     return result
 
