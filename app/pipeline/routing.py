@@ -4,13 +4,15 @@ Without ``sensor=`` (:func:`route`) a profile is chosen only when the scan's mea
 (:mod:`app.sensors.structure`: range-image grid and row elevations, ring elevations, or the
 elevations of an unorganised cloud) matches the profile's beam layout
 (:mod:`app.sensors.layout`; the shipped profiles' from :mod:`app.sensors.known`) *and* its
-intensity values can be in the profile's units. Otherwise :class:`NoMatchingProfile` (422):
+intensity values can be in the profile's units, and its coordinates can be metres from that
+sensor (the median return within its range). Otherwise :class:`NoMatchingProfile` (422):
 one short sentence (what was seen, how to register the sensor) and ``candidates``, every
 profile with what it expects and the measured mismatch. A profile without a
 known layout is never chosen automatically (it is listed, to be named with ``sensor=``).
 
 With ``sensor=`` (:func:`check_explicit`) the named profile is used unless the scan clearly
-contradicts it (another beam count or beam elevations, or intensity outside its units): then
+contradicts it (another beam count or beam elevations, intensity outside its units, or
+coordinates that are not metres from the sensor, e.g. millimetres): then
 422 says what was seen and what was expected (the numbers in ``candidates``, as above).
 Scans without a return are never refused (every label is 0 whatever the profile).
 
@@ -32,7 +34,12 @@ from app.profiles import SensorProfile
 from app.scan import Grid, IntensityEvidence, Scan, intensity_evidence
 from app.sensors.known import layout_of
 from app.sensors.layout import BeamLayout, Match, compare_cloud, compare_rows
-from app.sensors.structure import ScanStructure, measure, units_compatible
+from app.sensors.structure import (
+    ScanStructure,
+    distance_compatible,
+    measure,
+    units_compatible,
+)
 
 #: How to register a sensor, appended to every refusal (the details are in ``candidates``).
 REGISTER_HINT = "register the sensor with POST /profiles or lidarseg profiles create"
@@ -70,10 +77,21 @@ class Assessment:
     units: str
     #: The scale that brings the scan's values to the profile's units (None: not detected).
     intensity_scale: float | None = None
+    #: Whether the coordinates can be metres from this sensor (:func:`distance_compatible`).
+    distance_ok: bool = True
+    distance_seen: str = ""
+    max_range_m: float = 0.0
 
     @property
     def matches(self) -> bool:
-        return self.structure is not None and self.structure.ok is True and self.units_ok
+        return (self.structure is not None and self.structure.ok is True and self.units_ok
+                and self.distance_ok)
+
+    @property
+    def distance_problem(self) -> str:
+        """Why the coordinates are not metres from this sensor, with what to do."""
+        return (f"{self.distance_seen}, beyond its {self.max_range_m:g} m range: send "
+                "coordinates in metres in the sensor's frame (millimetres / 1000)")
 
     def candidate(self) -> dict[str, Any]:
         """The ``candidates`` entry of a refusal."""
@@ -85,6 +103,8 @@ class Assessment:
             why.append(self.structure.detail)
         if not self.units_ok:
             why.append(f"{self.units_seen} is not in {self.units} units")
+        if not self.distance_ok:
+            why.append(self.distance_problem)
         return {"sensor": self.name, "expects": f"{expects}; intensity in {self.units} units",
                 "mismatch": "; ".join(why) or None}
 
@@ -121,7 +141,9 @@ def assess(
         ok, seen = units_compatible(profile, scan.intensity, evidence, scale)
     else:
         ok, seen = True, "intensity scale given by the client"
-    return Assessment(name, layout, match, ok, seen, profile.intensity_units, scale)
+    near, near_seen = distance_compatible(profile, structure)
+    return Assessment(name, layout, match, ok, seen, profile.intensity_units, scale, near,
+                      near_seen, profile.max_range_m)
 
 
 def _decision(name: str, reason: str, structure: ScanStructure,
@@ -189,6 +211,13 @@ def route(
         return _decision(matches[0].name,
                          _reason(structure, matches[0], [a.name for a in matches[1:]]),
                          structure, matches[0])
+    if not any(a.distance_ok for a in found):
+        # The most actionable problem (and one the beams cannot show: they are angles).
+        raise NoMatchingProfile(
+            _fit(f"{found[0].distance_seen}, beyond every profile's range: send coordinates "
+                 "in metres in the sensor's frame (millimetres / 1000, centimetres / 100)"),
+            [a.candidate() for a in found],
+        )
     raise NoMatchingProfile(
         _fit(f"no sensor profile matches this scan ({structure.describe()}); the candidates "
              f"say what each profile expects; {REGISTER_HINT}",
@@ -218,6 +247,12 @@ def check_explicit(
         return _decision(name, "explicit", structure)
     a = assess(name, profile, structure, scan, evidence, check_units=intensity_scale is None)
     # (what the profile expects, what was measured against it), the structure first.
+    if not a.distance_ok:
+        raise NoMatchingProfile(
+            _fit(f"{a.distance_seen}, beyond the {a.max_range_m:g} m range of profile "
+                 f"{name!r}: send coordinates in metres in the sensor's frame (millimetres / 1000)"),
+            [a.candidate()],
+        )
     problems: list[tuple[str, str]] = []
     if a.structure is not None and a.structure.ok is False:
         assert a.layout is not None

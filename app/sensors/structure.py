@@ -14,6 +14,11 @@ Routing (:mod:`app.pipeline.routing`) compares this with each profile's
   subsampled), compared with a layout's beams (:func:`app.sensors.layout.compare_cloud`).
 * **Intensity units** (:func:`units_compatible`): judged from the values against each profile's
   own limits and normalisations.
+* **Distance units** (:func:`distance_compatible`): the median range of the returns (on at most
+  4,096 evenly spaced points) within the profile's maximum range. A scan in millimetres or
+  centimetres (Ouster's RANGE channel is in mm), or in a map frame far from the sensor, got
+  label 0 on every point with a 200 before; no real scan in metres has half its returns beyond
+  its sensor's range.
 """
 
 from __future__ import annotations
@@ -36,6 +41,10 @@ OUSTER_SHAPES: tuple[tuple[int, int], ...] = tuple(
 #: Returns closer than this are left out of the cloud elevations (laser offsets, the vehicle).
 CLOUD_MIN_RANGE_M = 5.0
 CLOUD_MAX_SAMPLES = 50_000
+#: Points sampled (evenly) for the median range of the distance-units check.
+RANGE_SAMPLES = 4096
+#: Fewer sampled returns than this say nothing about a scan's units (a degenerate upload).
+MIN_RANGE_RETURNS = 100
 ROW_MIN_RANGE_M = 2.0
 ORDERS: tuple[GridOrder, ...] = ("beam-major", "column-major")
 
@@ -51,6 +60,8 @@ class ScanStructure:
             returns (organised scans only).
         ring_elevations: (rings,) float64 degrees, top beam first (a ``ring`` field).
         cloud_elevations: (M,) float64 degrees of returns beyond 5 m (unorganised, no ring).
+        median_range_m: median range (m, if the scan is in metres) of the returns among
+            :data:`RANGE_SAMPLES` evenly spaced points; None with too few returns there.
     """
 
     points: int
@@ -62,6 +73,7 @@ class ScanStructure:
     row_elevations: npt.NDArray[np.float64] | None = None
     ring_elevations: npt.NDArray[np.float64] | None = None
     cloud_elevations: npt.NDArray[np.float64] | None = None
+    median_range_m: float | None = None
 
     @property
     def beams(self) -> int | None:
@@ -148,6 +160,16 @@ def candidate_grids(n: int, profiles: Iterable[SensorProfile] = ()) -> list[Grid
     return out
 
 
+def median_range(xyz: npt.NDArray[np.float32]) -> float | None:
+    """Median range of the finite, non-zero returns among at most :data:`RANGE_SAMPLES`
+    evenly spaced points of (N, 3) ``xyz`` (about 0.1 ms; None when the sample has fewer than
+    :data:`MIN_RANGE_RETURNS`)."""
+    step = max(1, len(xyz) // RANGE_SAMPLES)
+    r = _ranges(xyz[::step])
+    r = r[np.isfinite(r) & (r > 0)]
+    return float(np.median(r)) if r.size >= MIN_RANGE_RETURNS else None
+
+
 def measure(scan: Scan, profiles: Iterable[SensorProfile] = ()) -> ScanStructure:
     """The structure of ``scan`` (see the module docstring); ``profiles`` add grid shapes."""
     xyz = scan.xyz
@@ -155,26 +177,38 @@ def measure(scan: Scan, profiles: Iterable[SensorProfile] = ()) -> ScanStructure
     returns = _checks.count_returns(xyz)
     if returns == 0:
         return ScanStructure(n, 0)
+    med = median_range(xyz)
     if scan.grid is not None:
         # Given by the reader (an Ouster recording's metadata) or the client: trusted as the
         # layout; its rows are still compared with the profile's beams.
-        return ScanStructure(n, returns, grid=scan.grid,
+        return ScanStructure(n, returns, median_range_m=med, grid=scan.grid,
                              row_elevations=row_elevations(xyz, scan.grid))
     for grid in candidate_grids(n, profiles):
         if grid_is_plausible(xyz, grid):
-            return ScanStructure(n, returns, grid=grid, grid_checked=True,
+            return ScanStructure(n, returns, median_range_m=med, grid=grid, grid_checked=True,
                                  row_elevations=row_elevations(xyz, grid))
     ring = scan.extra.get("ring")
     if ring is not None:
         rings = ring_elevations(ring, xyz)
         if rings is not None:
-            return ScanStructure(n, returns, ring_elevations=rings)
+            return ScanStructure(n, returns, median_range_m=med, ring_elevations=rings)
     rng = _ranges(xyz)  # only a plain cloud needs every range (~4 ms per 131k points)
     far = np.flatnonzero(np.isfinite(rng) & (rng > CLOUD_MIN_RANGE_M) & np.isfinite(xyz[:, 2]))
     if far.size > CLOUD_MAX_SAMPLES:
         far = far[:: far.size // CLOUD_MAX_SAMPLES + 1]
     el = np.degrees(np.arcsin(np.clip(xyz[far, 2].astype(np.float64) / rng[far], -1.0, 1.0)))
-    return ScanStructure(n, returns, cloud_elevations=el)
+    return ScanStructure(n, returns, median_range_m=med, cloud_elevations=el)
+
+
+def distance_compatible(profile: SensorProfile, structure: ScanStructure) -> tuple[bool, str]:
+    """Can the scan's coordinates be metres in the sensor's frame, for ``profile``?
+    (compatible, what was seen): its median range within the profile's ``max_range_m``."""
+    m = structure.median_range_m
+    if m is None:
+        return True, "no range measured"
+    seen = f"the median return is {m:,.0f} m from the sensor" if m >= 10 else \
+        f"the median return is {m:.2g} m from the sensor"
+    return m <= profile.max_range_m, seen
 
 
 def units_compatible(profile: SensorProfile, intensity: npt.NDArray[np.float32],

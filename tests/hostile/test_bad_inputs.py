@@ -618,3 +618,17 @@ def test_replay_of_the_tests_api_cases_leaves_the_shared_app_unharmed(
         assert_sentence(resp, resp.status_code)
     assert_healthy(module_client)
     assert_store_intact(module_store, digest)
+
+
+@pytest.mark.parametrize("sensor", [None, OUSTER])
+def test_a_scan_in_millimetres_is_a_422_that_says_metres(
+    module_client: TestClient, module_store: Path, digest: str, sim: SimulatedScan,
+    sensor: str | None,
+) -> None:
+    """Before: 200 and label 0 on every point, nothing to say why."""
+    data = rows(sim.scan.xyz * np.float32(1000.0), sim.scan.intensity)
+    params = {"sensor": sensor} if sensor else {}
+    msg = refused(module_client, module_store, digest,
+                  post_scan(module_client, data.tobytes(), **params), 422,
+                  contains="coordinates in metres in the sensor's frame")
+    assert msg.startswith("the median return is ")

@@ -120,3 +120,25 @@ def test_the_routings_findings_label_as_a_fresh_segmenter_does(
     bad.intensity[5] = -1.0
     masked, _ = svc.segment(bad, sensor=decision.profile, intensity_scale=None)
     assert masked.features.intensity_scale == fresh.features.intensity_scale
+
+
+@pytest.mark.parametrize("path", [RELLIS_OS1_SCAN, RELLIS_VLP_SCAN, KITTI])
+@pytest.mark.parametrize(("unit", "factor"), [("centimetres", 100.0), ("millimetres", 1000.0)])
+def test_coordinates_not_in_metres_are_refused_with_the_fix(
+    svc: LidarSegService, path: Path, unit: str, factor: float
+) -> None:
+    """Every real scan in cm or mm (Ouster's RANGE channel is in mm) was answered 200 with label
+    0 on every point (the OS1-64 scan in cm: 7 grass points of 18,621). Its beams are angles, so
+    only the distances tell: routed or named, a 422 that says to send metres."""
+    scan = _scan(path)
+    assert np.count_nonzero(svc.segment(scan, sensor=None, intensity_scale=None)[0].labels)
+    wrong = Scan(scan.xyz * np.float32(factor), scan.intensity)
+    with pytest.raises(NoMatchingProfile) as err:
+        svc.segment(wrong, sensor=None, intensity_scale=None)
+    assert "beyond every profile's range" in str(err.value)
+    assert "in metres in the sensor's frame" in str(err.value)
+    named = svc.segment(scan, sensor=None, intensity_scale=None)[1].profile
+    with pytest.raises(NoMatchingProfile) as err:
+        svc.segment(wrong, sensor=named, intensity_scale=None)
+    assert f"m range of profile {named!r}" in str(err.value)
+    assert err.value.candidates[0]["mismatch"].startswith("the median return is")
