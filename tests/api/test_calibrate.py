@@ -293,3 +293,25 @@ def test_fused_refit_publishes_a_version_that_serves(
 def test_fused_refit_needs_admin(client: TestClient, sim_fit: SimulatedScan) -> None:
     resp = client.post("/calibrate/fused", params={"sensor": OUSTER}, files=mode_parts(sim_fit))
     assert resp.status_code == 401
+
+
+def test_a_scan_with_a_few_impossible_intensities_is_refitted_as_it_is_segmented(
+    client: TestClient, admin: dict[str, str], sim_fit: SimulatedScan
+) -> None:
+    """/segment?sensor= masks a few impossible intensities (label 0) before checking the scan
+    against the profile; a refit upload goes through the same check, so the same scan is
+    accepted by both (it was a 422 from the refit when the upload was checked unmasked)."""
+    rows = np.empty((len(sim_fit.scan), 4), "<f4")
+    rows[:, :3] = sim_fit.scan.xyz
+    rows[:, 3] = sim_fit.scan.intensity
+    hits = np.flatnonzero(sim_fit.hit)
+    rows[hits[::40], 3] = 1e30  # 2.5 % of the returns beyond any raw count
+    rows[hits[20::40], 3] = -3.0
+    resp = client.post("/segment", params={"sensor": OUSTER}, content=rows.tobytes(),
+                       headers={"Content-Type": "application/octet-stream"})
+    assert resp.status_code == 200, resp.text
+    files = [("scan", ("s.bin", rows.tobytes(), "application/octet-stream")),
+             ("labels", ("s.label", sim_fit.labels.astype("<u4").tobytes(),
+                         "application/octet-stream"))]
+    resp = client.post("/calibrate/modes", params={"sensor": OUSTER}, files=files, headers=admin)
+    assert resp.status_code == 201, resp.text
