@@ -227,16 +227,18 @@ class LidarSegService:
             decision = route(routed, profiles, intensity_scale=intensity_scale,
                              evidence=raw if routed is scan else None)
             seg = self.registry.get(decision.profile)
+            scan = mask_impossible_intensity(
+                scan, intensity_limit(seg.profile, intensity_scale), raw)
         else:
             seg = self.registry.get(sensor)
-            # A scan that contradicts the named profile's beam layout or units is refused.
+            # A scan that contradicts the named profile's beam layout or units is refused;
+            # the one it accepts is already masked with this profile's limit.
             routed, decision = checked_scan(scan, sensor, seg.profile,
                                             intensity_scale=intensity_scale, raw=raw)
+            scan = routed
         if decision.grid is not None and scan.grid is None:
             # e.g. an ouster-sdk (beam-major) frame
             scan = scan.with_grid(decision.grid, checked=decision.grid_checked)
-        scan = mask_impossible_intensity(scan, intensity_limit(seg.profile, intensity_scale),
-                                         raw)
         scale = intensity_scale
         if scale is None and scan.intensity is routed.intensity:
             scale = decision.intensity_scale  # detected from these very values
