@@ -19,7 +19,7 @@ import time
 from collections.abc import AsyncIterator
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from app import __version__
@@ -29,6 +29,7 @@ from app.api.gate import AdmissionGate
 from app.api.limits import BodyLimitMiddleware
 from app.api.metrics import ObservabilityMiddleware, show_profiles
 from app.api.pipeline import Pipeline, ProcessPipeline, ThreadPipeline, default_slots
+from app.api.query import refuse_unexpected_query
 from app.api.routes import reports, router, viewer
 from app.config import Settings
 from app.service import LidarSegService
@@ -149,6 +150,9 @@ def create_app(
         version=__version__,
         summary="Off-road LiDAR intensity-based semantic segmentation",
         lifespan=lifespan,
+        # Every route refuses a query name it does not take (422), before its own dependencies
+        # and before its body is read (app.api.query).
+        dependencies=[Depends(refuse_unexpected_query)],
     )
     app.state.settings = settings
     app.state.service = None
