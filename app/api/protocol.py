@@ -20,7 +20,15 @@ EMFILE. :class:`LimitedHttpToolsProtocol` adds, per worker process:
   head (idle keep-alive or slowloris), else it is refused with 503 and closed;
 * a request the HTTP parser cannot read (a bad request line, header or chunk framing) is
   answered 400 ``{"error"}`` like every other refusal, not uvicorn's plain-text
-  "Invalid HTTP request received.", and closed.
+  "Invalid HTTP request received.", and closed;
+* a request sent with ``Expect: 100-continue`` (curl's default for bodies over 1 MiB) and
+  answered before the app asked for its body (a 503 at capacity, a 401, a 413) gets
+  ``Connection: close``: the client never sent the body, so the connection's framing is lost
+  (uvicorn kept it open, the parser waiting for a body that never comes). Such a client gets
+  its refusal without uploading the scan at all;
+* the rest of a body refused early (answered before it arrived, e.g. a 503 to a client
+  without ``Expect``) must arrive within ``LIDARSEG_HEAD_TIMEOUT_S`` too, else the connection
+  is closed (it was only ever closed by the client).
 
 The subclass hooks uvicorn's parser callbacks (``on_url``, ``on_header``,
 ``on_headers_complete``, ``on_body``, ``on_message_complete``, ``on_response_complete``);
@@ -38,7 +46,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol, RequestResponseCycle
 
 log = logging.getLogger("lidarseg.connections")
 
@@ -110,6 +118,7 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
         self._refused = False
         self._message_complete = False  # the current request's body has been parsed
         self._head_timer: asyncio.TimerHandle | None = None
+        self._drain_timer: asyncio.TimerHandle | None = None
 
     # ------------------------------------------------------------------ helpers
     def _refuse(self, status: int, message: str) -> None:
@@ -133,6 +142,19 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
         if self._head_timer is not None:
             self._head_timer.cancel()
             self._head_timer = None
+
+    def _cancel_drain_timer(self) -> None:
+        if self._drain_timer is not None:
+            self._drain_timer.cancel()
+            self._drain_timer = None
+
+    def _drain_timeout(self) -> None:
+        """The rest of an already answered body did not arrive in time: nothing to answer."""
+        self._drain_timer = None
+        if not self._message_complete and self.transport is not None and \
+                not self.transport.is_closing():
+            self._refused = True
+            self.transport.close()
 
     def _head_timeout(self) -> None:
         self._head_timer = None
@@ -175,6 +197,7 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._cancel_head_timer()
+        self._cancel_drain_timer()
         super().connection_lost(exc)
 
     def data_received(self, data: bytes) -> None:
@@ -225,6 +248,9 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
         self._in_head = False
         self._cancel_head_timer()
         super().on_headers_complete()
+        cycle = self.cycle
+        if cycle is not None and cycle.waiting_for_100_continue:
+            _close_if_answered_before_continue(cycle)
 
     def on_body(self, body: bytes) -> None:
         if self._refused:
@@ -247,6 +273,7 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
         if self._refused:
             return
         self._message_complete = True
+        self._cancel_drain_timer()
         answered = self.cycle is not None and self.cycle.response_complete
         super().on_message_complete()
         if answered:
@@ -257,10 +284,29 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
         super().on_response_complete()
         if self._message_complete:
             self._next_head()
-        # else: the rest of this request's body is still arriving (and being discarded); it
-        # must not count as the next request's head.
+        elif self.transport is not None and not self.transport.is_closing():
+            # The rest of this request's body is still arriving (and being discarded); it
+            # must not count as the next request's head, nor take forever.
+            self._cancel_drain_timer()
+            self._drain_timer = self.loop.call_later(self._limits.head_timeout_s,
+                                                     self._drain_timeout)
 
     def _next_head(self) -> None:
         if self.transport is not None and not self.transport.is_closing() and \
                 not self._refused and not self.pipeline:
             self._arm_head_timer()  # the next request's head has the same deadline
+
+
+def _close_if_answered_before_continue(cycle: RequestResponseCycle) -> None:
+    """Make ``cycle`` (a request with ``Expect: 100-continue``) close its connection when its
+    response starts before the app asked for the body (uvicorn then never sends 100 Continue,
+    and the client does not send the body). The app gets ``cycle.send`` when its task first
+    runs, after this."""
+    send = cycle.send
+
+    async def send_closing(message: Any) -> None:
+        if not cycle.response_started and cycle.waiting_for_100_continue:
+            cycle.keep_alive = False  # uvicorn adds "connection: close" and closes after
+        await send(message)
+
+    cycle.send = send_closing  # type: ignore[method-assign]

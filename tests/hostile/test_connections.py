@@ -195,6 +195,83 @@ def test_malformed_http_gets_a_json_400_and_a_close(limited_server: Server,
     assert httpx.get(limited_server.url + "/healthz").status_code == 200
 
 
+def _closed_within(s: socket.socket, seconds: float) -> tuple[bytes, float]:
+    """Everything the server sends until it closes the connection, and how long that took
+    (raises TimeoutError when it is still open after ``seconds``)."""
+    s.settimeout(seconds)
+    t0, data = time.monotonic(), b""
+    while chunk := s.recv(65536):
+        data += chunk
+    return data, time.monotonic() - t0
+
+
+def _head(path: str, length: int, *extra: bytes) -> bytes:
+    return b"\r\n".join([b"POST " + path.encode() + b" HTTP/1.1", b"Host: x",
+                         b"Content-Type: " + OCTET.encode(),
+                         b"Content-Length: %d" % length, *extra, b"", b""])
+
+
+def test_an_early_answer_to_expect_100_continue_closes_the_connection(
+        limited_server: Server) -> None:
+    """A 401 before the body was asked for: the client (as curl does) never sends its body.
+    Before, the connection stayed open with the parser waiting for 1 MB that never came."""
+    s = _connect(limited_server)
+    try:
+        s.sendall(_head("/calibrate/modes?sensor=x", 1_000_000, b"Expect: 100-continue"))
+        answer, _ = _closed_within(s, 5.0)
+    finally:
+        s.close()
+    assert answer.startswith(b"HTTP/1.1 401 ") and b"100 Continue" not in answer
+    assert b"connection: close" in answer.lower()
+
+
+def test_expect_100_continue_gets_its_continue_and_its_answer(limited_server: Server,
+                                                               sim: SimulatedScan) -> None:
+    body = kitti_bytes(sim.scan)
+    s = _connect(limited_server)
+    try:
+        s.sendall(_head(f"/segment?sensor={OUSTER}", len(body), b"Expect: 100-continue"))
+        assert _read_status(s) == b"HTTP/1.1 100 Continue"
+        s.sendall(body)
+        s.sendall(_head("/healthz", 0).replace(b"POST", b"GET"))  # kept alive afterwards
+        s.settimeout(30)
+        data = b""
+        while data.count(b"HTTP/1.1 200 ") < 2:
+            chunk = s.recv(1 << 20)
+            assert chunk, data[:200]
+            data += chunk
+    finally:
+        s.close()
+
+
+def test_the_rest_of_a_refused_body_must_arrive_in_time(limited_server: Server) -> None:
+    """Answered 401 before its body, the client trickles the rest, a byte every 0.3 s (each
+    byte restarts uvicorn's keep-alive timer): closed after the head timeout (1.5 s here);
+    before, only when the client gave up."""
+    s = _connect(limited_server)
+    s.sendall(_head("/calibrate/modes?sensor=x", 1_000_000) + b"\0" * 10)
+    s.settimeout(0.3)
+    t0, answer, closed = time.monotonic(), b"", False
+    try:
+        while not closed and time.monotonic() - t0 < 8.0:
+            try:
+                chunk = s.recv(65536)
+                answer += chunk
+                closed = not chunk
+            except TimeoutError:
+                try:
+                    s.sendall(b"\0")
+                except OSError:
+                    closed = True
+            except OSError:
+                closed = True
+    finally:
+        s.close()
+    took = time.monotonic() - t0
+    assert answer.startswith(b"HTTP/1.1 401 ")
+    assert closed and 1.0 < took < 4.0, took
+
+
 def test_a_client_that_leaves_mid_body_is_not_a_server_error(limited_server: Server) -> None:
     """Content-Length 1600, 16 bytes sent, then the socket closed: counted as the client's
     error (client_disconnect), never as a 500, and no traceback in the log."""
