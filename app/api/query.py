@@ -8,7 +8,7 @@ nothing were wrong. :func:`refuse_unexpected_query` (an application-level depend
 What a route takes comes from FastAPI's own dependant: the ``Query`` parameters of the route and
 of its dependencies at any depth (a pydantic model given as ``Query`` stands for its fields), so
 a new ``Query`` parameter is accepted without touching this module; a list-typed one may repeat.
-The one addition is :data:`PAGE_QUERIES`: a query that a page's own script reads in the browser.
+(The viewer page declares the ``?renderer=`` its script reads, hidden from the schema.)
 
 The check runs before every other dependency (so before the admin guard and the readiness check)
 and before the route reads its body: no route has a body FastAPI reads itself (scans, forms and
@@ -32,10 +32,6 @@ from pydantic import BaseModel
 
 from app.errors import InvalidParameter
 from app.formats._common import quoted
-
-#: Query names read by a page's script, not by its route (by route path): the viewer's
-#: ``?renderer=webgl|canvas2d`` (app/static/viewer.js).
-PAGE_QUERIES: dict[str, tuple[str, ...]] = {"/": ("renderer",)}
 
 #: How many distinct unknown names one message lists.
 MAX_LISTED = 3
@@ -75,8 +71,8 @@ def _field_names(field: Any) -> Iterator[tuple[str, bool]]:
         yield info.alias or name, field_annotation_is_sequence(info.annotation)
 
 
-def query_spec(dependant: Dependant, extra: Iterable[str] = ()) -> QuerySpec:
-    """What a route with this dependant takes (plus ``extra`` names, taken once)."""
+def query_spec(dependant: Dependant) -> QuerySpec:
+    """What a route with this dependant takes."""
     repeats: dict[str, bool] = {}
     stack, seen = [dependant], set()
     while stack:
@@ -89,8 +85,6 @@ def query_spec(dependant: Dependant, extra: Iterable[str] = ()) -> QuerySpec:
                 # Declared twice (route and dependency): it may repeat only if both allow it.
                 repeats[name] = repeats.get(name, True) and may_repeat
         stack.extend(reversed(current.dependencies))
-    for name in extra:
-        repeats.setdefault(name, False)
     return QuerySpec(tuple(repeats), frozenset(n for n, r in repeats.items() if r))
 
 
@@ -102,7 +96,7 @@ def spec_of(route: APIRoute) -> QuerySpec:
     """The (cached) :class:`QuerySpec` of ``route``."""
     hit = _SPECS.get(id(route))
     if hit is None or hit[0] is not route:
-        hit = (route, query_spec(route.dependant, PAGE_QUERIES.get(route.path, ())))
+        hit = (route, query_spec(route.dependant))
         _SPECS[id(route)] = hit
     return hit[1]
 

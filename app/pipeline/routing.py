@@ -250,7 +250,8 @@ def check_explicit(
     if not a.distance_ok:
         raise NoMatchingProfile(
             _fit(f"{a.distance_seen}, beyond the {a.max_range_m:g} m range of profile "
-                 f"{name!r}: send coordinates in metres in the sensor's frame (millimetres / 1000)"),
+                 f"{name!r}: send coordinates in metres in the sensor's frame "
+                 "(millimetres / 1000)"),
             [a.candidate()],
         )
     problems: list[tuple[str, str]] = []

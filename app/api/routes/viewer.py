@@ -10,9 +10,9 @@ report plots use too.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.responses import Response
@@ -28,8 +28,13 @@ router = APIRouter(tags=["viewer"])
 
 
 @router.api_route("/", methods=["GET", "HEAD"], include_in_schema=False)
-def index() -> FileResponse:
-    """The viewer page."""
+def index(
+    renderer: Annotated[str | None, Query(
+        include_in_schema=False,
+        description="read by the page's script (app/static/viewer.js), not here")] = None,
+) -> FileResponse:
+    """The viewer page (``?renderer=`` is the page script's: declared so that the query check,
+    app/api/query.py, knows it)."""
     # no-cache: the page is tiny and must follow the assets of the running version.
     return FileResponse(STATIC_DIR / "index.html", media_type="text/html",
                         headers=html_headers(VIEWER_CSP, "no-cache"))
