@@ -42,11 +42,13 @@ from collections.abc import Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
 
+import h11
 import httpx
 import numpy as np
 import psutil
 
 from app.client import parse_server_timing
+from bench.expect_client import ExpectClient
 from bench.results_doc import lookup
 
 T = TypeVar("T")
@@ -67,6 +69,16 @@ TARGETS: tuple[tuple[str, str, str, float], ...] = (
     ("64 clients: /healthz p99 (ms)", "clients64.healthz_ms.p99", "<=", 50),
     ("64 clients: peak RSS of the worker process (MiB)", "clients64.peak_rss_mib.worker",
      "<=", 400),
+    # The same clients with Expect: 100-continue: a refusal is answered from the head, so its
+    # latency is the server's, not the client's 2 MiB upload (see the transport floor).
+    ("64 Expect clients: p99 of the 200 answers (ms)", "clients64_expect.ok_latency_ms.p99",
+     "<=", 250),
+    ("64 Expect clients: slowest 503 (ms)", "clients64_expect.rejected_latency_ms.max", "<=",
+     50),
+    ("64 Expect clients: connection errors", "clients64_expect.errors", "<=", 0),
+    ("64 Expect clients: 503s without Retry-After",
+     "clients64_expect.rejected_without_retry_after", "<=", 0),
+    ("64 Expect clients: /healthz p99 (ms)", "clients64_expect.healthz_ms.p99", "<=", 50),
     ("80k identical points: answer (s)", "pathological.identical_80k.seconds", "<=", 2),
     ("80k identical points: /healthz p99 (ms)", "pathological.identical_80k.healthz_ms.p99",
      "<=", 50),
@@ -230,8 +242,42 @@ def memory(server_pid: int) -> dict[str, Any]:
     }
 
 
+class _HttpxPoster:
+    """One httpx connection (writes the whole body before reading any answer)."""
+
+    def __init__(self, url: str) -> None:
+        limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
+        self.http = httpx.AsyncClient(base_url=url, timeout=60, limits=limits)
+
+    async def post(self, body: bytes) -> tuple[int, dict[str, str]]:
+        r = await self.http.post("/segment", content=body, headers={"Content-Type": OCTET})
+        return r.status_code, {k.lower(): v for k, v in r.headers.items()}
+
+    async def close(self) -> None:
+        await self.http.aclose()
+
+
+class _ExpectPoster:
+    """One connection that uploads only after 100 Continue (:mod:`bench.expect_client`)."""
+
+    def __init__(self, url: str) -> None:
+        self.client = ExpectClient(url)
+
+    async def post(self, body: bytes) -> tuple[int, dict[str, str]]:
+        a = await asyncio.wait_for(
+            self.client.post("/segment", body, {"Content-Type": OCTET}), timeout=60)
+        return a.status, a.headers
+
+    async def close(self) -> None:
+        await self.client.close()
+
+
+#: Errors a client counts as connection errors.
+CLIENT_ERRORS = (httpx.HTTPError, OSError, h11.ProtocolError, asyncio.TimeoutError)
+
+
 async def _clients(url: str, body: bytes, clients: int, duration_s: float,
-                   backoff: bool = True) -> dict[str, Any]:
+                   backoff: bool = True, expect: bool = False) -> dict[str, Any]:
     ok_ms: list[float] = []
     rej_ms: list[float] = []
     queue_ms: list[float] = []
@@ -239,46 +285,46 @@ async def _clients(url: str, body: bytes, clients: int, duration_s: float,
     other: dict[str, int] = {}
     errors: list[str] = []
     no_retry_after = 0
-    limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
     # Made before the clock starts: an httpx client costs ~15 ms of CPU to make (its SSL
     # context), which the first scans of the others waited for when each client made its own
     # (measured: the first 503s took 1.5 s).
-    https = [httpx.AsyncClient(base_url=url, timeout=60, limits=limits) for _ in range(clients)]
+    posters = [(_ExpectPoster if expect else _HttpxPoster)(url) for _ in range(clients)]
     begin = time.perf_counter()
     end = time.monotonic() + duration_s
     # (status, latency ms) of the requests sent after the first second: the clients all start
     # at one instant, and that first burst (every client's 2 MiB at once) is reported apart.
     later: list[tuple[int, float]] = []
 
-    async def client(http: httpx.AsyncClient) -> None:
+    async def client(poster: _HttpxPoster | _ExpectPoster) -> None:
         nonlocal no_retry_after
-        async with http:
+        try:
             while time.monotonic() < end:
                 t0 = time.perf_counter()
                 try:
-                    r = await http.post("/segment", content=body,
-                                        headers={"Content-Type": OCTET})
-                except httpx.HTTPError as exc:
+                    status, headers = await poster.post(body)
+                except CLIENT_ERRORS as exc:
                     errors.append(repr(exc))
                     continue
                 dt = (time.perf_counter() - t0) * 1e3
                 if t0 - begin >= STEADY_AFTER_S:
-                    later.append((r.status_code, dt))
-                if r.status_code == 200:
+                    later.append((status, dt))
+                if status == 200:
                     ok_ms.append(dt)
-                    timing = parse_server_timing(r.headers.get("server-timing", ""))
+                    timing = parse_server_timing(headers.get("server-timing", ""))
                     queue_ms.append(timing.get("queue", 0.0))
                     pipeline_ms.append(timing.get("pipeline", 0.0))
-                elif r.status_code == 503:
+                elif status == 503:
                     rej_ms.append(dt)
-                    retry = r.headers.get("retry-after", "")
+                    retry = headers.get("retry-after", "")
                     no_retry_after += not retry.isdigit()
                     if backoff and retry.isdigit():
                         await asyncio.sleep(min(float(retry), max(0.0, end - time.monotonic())))
                 else:
-                    other[str(r.status_code)] = other.get(str(r.status_code), 0) + 1
+                    other[str(status)] = other.get(str(status), 0) + 1
+        finally:
+            await poster.close()
 
-    await asyncio.gather(*(client(h) for h in https))
+    await asyncio.gather(*(client(p) for p in posters))
     return {"ok": len(ok_ms), "rejected": len(rej_ms), "other_statuses": other,
             "errors": len(errors), "error_examples": errors[:3],
             "rejected_without_retry_after": no_retry_after,
@@ -336,6 +382,45 @@ def check(doc: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+def _measured_phase(server: Any, body: bytes, clients: int, duration_s: float, *,
+                    backoff: bool = True, expect: bool = False) -> dict[str, Any]:
+    """One closed-loop phase of ``clients`` against ``server`` with the /healthz probe: the
+    clients' result plus where the CPU went, /healthz latency, refusals by reason (since the
+    server started) and peak memory (peaks since the server started)."""
+    cpu0, own0, srv0 = psutil.cpu_times(), _tree_cpu(os.getpid()), _tree_cpu(server.proc.pid)
+    with HealthProbe(server.url) as probe:
+        res = run_clients(_clients(server.url, body, clients, duration_s, backoff, expect))
+    cpu1, own1, srv1 = psutil.cpu_times(), _tree_cpu(os.getpid()), _tree_cpu(server.proc.pid)
+    busy = sum(cpu1) - cpu1.idle - (sum(cpu0) - cpu0.idle)
+    # Where the machine's CPU went: the server (worker + pipeline), this benchmark's own
+    # clients (same machine), everything else (other jobs: the numbers are disturbed).
+    res["cpu_cores"] = {
+        "server": round((srv1 - srv0) / duration_s, 2),
+        "bench_clients": round((own1 - own0 - (srv1 - srv0)) / duration_s, 2),
+        "other_processes": round((busy - (own1 - own0)) / duration_s, 2),
+    }
+    res["healthz_ms"] = percentiles(probe.ms)
+    res["healthz_failures"] = probe.failures
+    res["rejected_by_reason"] = rejected_by_reason(httpx.get(server.url + "/metrics").text)
+    res["peak_rss_mib"] = memory(server.proc.pid)
+    res["machine_busy_cores"] = round(busy / duration_s, 2)
+    return res
+
+
+def _print_phase(title: str, res: dict[str, Any]) -> None:
+    print(f"{title}: {res['ok']} answers (p99 {res['ok_latency_ms'].get('p99')} ms), "
+          f"{res['rejected']} 503s (max {res['rejected_latency_ms'].get('max')} ms), "
+          f"{res['errors']} errors; /healthz p99 {res['healthz_ms'].get('p99')} ms; peak RSS "
+          f"{res['peak_rss_mib']}", flush=True)
+    later = res["after_first_second"]
+    print(f"  after the first second: 200s p99 {later['ok_latency_ms'].get('p99')} ms, "
+          f"503s p50 {later['rejected_latency_ms'].get('p50')} max "
+          f"{later['rejected_latency_ms'].get('max')} ms; server-side 200s: queue p99 "
+          f"{res['ok_queue_ms'].get('p99')} ms, pipeline p99 "
+          f"{res['ok_pipeline_ms'].get('p99')} ms; refusals {res['rejected_by_reason']}; "
+          f"cores {res['cpu_cores']}", flush=True)
+
+
 def run(data: Path, store: Path, work: Path, *, clients: int = 64,
         duration_s: float = 10.0, no_backoff: bool = False) -> dict[str, Any]:
     """Both parts against one fresh single-worker server; returns the result document."""
@@ -354,46 +439,19 @@ def run(data: Path, store: Path, work: Path, *, clients: int = 64,
         with httpx.Client(base_url=server.url, timeout=60) as http:  # warm every slot
             for _ in range(10):
                 http.post("/segment", content=body, headers={"Content-Type": OCTET})
-        cpu0, own0, srv0 = psutil.cpu_times(), _tree_cpu(os.getpid()), _tree_cpu(server.proc.pid)
-        with HealthProbe(server.url) as probe:
-            res = run_clients(_clients(server.url, body, clients, duration_s))
-        cpu1, own1, srv1 = psutil.cpu_times(), _tree_cpu(os.getpid()), _tree_cpu(server.proc.pid)
-        busy = sum(cpu1) - cpu1.idle - (sum(cpu0) - cpu0.idle)
-        # Where the machine's CPU went: the server (worker + pipeline), this benchmark's own
-        # clients (same machine), everything else (other jobs: the numbers are disturbed).
-        res["cpu_cores"] = {
-            "server": round((srv1 - srv0) / duration_s, 2),
-            "bench_clients": round((own1 - own0 - (srv1 - srv0)) / duration_s, 2),
-            "other_processes": round((busy - (own1 - own0)) / duration_s, 2),
-        }
-        res["healthz_ms"] = percentiles(probe.ms)
-        res["healthz_failures"] = probe.failures
-        res["rejected_by_reason"] = rejected_by_reason(httpx.get(server.url + "/metrics").text)
-        res["peak_rss_mib"] = memory(server.proc.pid)
-        res["machine_busy_cores"] = round(busy / duration_s, 2)
+        res = _measured_phase(server, body, clients, duration_s)
         doc["clients64" if clients == 64 else f"clients{clients}"] = res
-        print(f"overload {clients} clients x {duration_s:g} s: {res['ok']} answers "
-              f"(p99 {res['ok_latency_ms'].get('p99')} ms), {res['rejected']} 503s (max "
-              f"{res['rejected_latency_ms'].get('max')} ms), {res['errors']} errors; /healthz "
-              f"p99 {res['healthz_ms'].get('p99')} ms; peak RSS {res['peak_rss_mib']}",
-              flush=True)
-        later = res["after_first_second"]
-        print(f"  after the first second: 200s p99 {later['ok_latency_ms'].get('p99')} ms, "
-              f"503s p50 {later['rejected_latency_ms'].get('p50')} max "
-              f"{later['rejected_latency_ms'].get('max')} ms; server-side 200s: queue p99 "
-              f"{res['ok_queue_ms'].get('p99')} ms, pipeline p99 "
-              f"{res['ok_pipeline_ms'].get('p99')} ms; refusals {res['rejected_by_reason']}; "
-              f"cores {res['cpu_cores']}", flush=True)
+        _print_phase(f"overload {clients} clients x {duration_s:g} s", res)
+        # The same clients sending Expect: 100-continue (curl's way): a refusal costs no upload.
+        res = _measured_phase(server, body, clients, duration_s, expect=True)
+        doc[f"clients{clients}_expect"] = res
+        _print_phase(f"overload {clients} clients x {duration_s:g} s, Expect: 100-continue",
+                     res)
 
         if no_backoff:
-            with HealthProbe(server.url) as probe:
-                hammer = run_clients(_clients(server.url, body, clients, duration_s, False))
-            hammer["healthz_ms"] = percentiles(probe.ms)
+            hammer = _measured_phase(server, body, clients, duration_s, backoff=False)
             doc[f"clients{clients}_no_backoff"] = hammer
-            print(f"overload without backoff: {hammer['ok']} answers (p99 "
-                  f"{hammer['ok_latency_ms'].get('p99')} ms), {hammer['rejected']} 503s, "
-                  f"{hammer['errors']} errors; /healthz p99 {hammer['healthz_ms'].get('p99')}",
-                  flush=True)
+            _print_phase("overload without backoff", hammer)
 
         # What the same 64 clients' 503s cost with a server that does nothing but refuse them.
         floor = doc["transport_floor"] = transport_floor(body, clients)
