@@ -25,7 +25,6 @@ from types import NoneType, UnionType
 from typing import Any, Union, get_args, get_origin
 
 from fastapi import Request
-from fastapi._compat import field_annotation_is_sequence
 from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from pydantic import BaseModel
@@ -60,15 +59,23 @@ def _param_model(annotation: Any) -> type[BaseModel] | None:
     return None
 
 
+def _is_sequence(annotation: Any) -> bool:
+    """A list/tuple/set annotation (or an optional one): FastAPI collects every value."""
+    if get_origin(annotation) in (Union, UnionType):
+        return any(_is_sequence(a) for a in get_args(annotation) if a is not NoneType)
+    origin = get_origin(annotation) or annotation
+    return isinstance(origin, type) and issubclass(origin, list | tuple | set | frozenset)
+
+
 def _field_names(field: Any) -> Iterator[tuple[str, bool]]:
     """``(name on the wire, may repeat)`` of one query parameter of a dependant."""
     annotation = field.field_info.annotation
     model = _param_model(annotation)
     if model is None:
-        yield field.alias, field_annotation_is_sequence(annotation)
+        yield field.alias, _is_sequence(annotation)
         return
     for name, info in model.model_fields.items():
-        yield info.alias or name, field_annotation_is_sequence(info.annotation)
+        yield info.alias or name, _is_sequence(info.annotation)
 
 
 def query_spec(dependant: Dependant) -> QuerySpec:
