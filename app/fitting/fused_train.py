@@ -55,6 +55,10 @@ F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 
 
+#: Most networks one fused model averages.
+MAX_MEMBERS = 8
+
+
 @dataclass(frozen=True)
 class FusedConfig:
     """Everything that defines a fused model fit (recorded in its manifest and report).
@@ -73,6 +77,16 @@ class FusedConfig:
         sampling sees it, for every factor k here (every k-th beam, k times wider cells: its
         objects as at k times their range; :mod:`app.fitting.augment`). Copies are training
         data; their held-out parts are scored only in the ``coarser_sampling`` protocol.
+    members: networks trained on the same rows with seeds ``seed``, ``seed + 1``, ...; the
+        model is their average (see :class:`FusedMLPClassifier`). The shipped profiles use 1.
+        Measured with 3 (``make model-store`` with ``members=3``, every number held out): OS1
+        blocks 38.28 -> 38.62, all-labelled 36.36 -> 36.73, 2x / 3x coarser sampling 36.52 /
+        34.65 -> 38.27 / 36.27, the OS1 model on the VLP-32C scan 26.04 -> 26.53; VLP-32C
+        blocks 30.25 -> 31.10 (its model on the OS1 scan 34.89 -> 34.34); HDL-64E blocks 47.75
+        -> 48.77 (KITTI vegetation 62.47 -> 63.69, terrain 14.92 -> 14.67). Not the default
+        yet: the members are fitted one after another, so the store build took 43.5 min
+        instead of 15 (and a fused refit three times as long); fitting them in parallel is
+        the next step.
     """
 
     hidden: tuple[int, ...] = (32,)
@@ -89,9 +103,12 @@ class FusedConfig:
     smoothing: SmoothingParams = field(default_factory=SmoothingParams)
     coarse_copies: tuple[int, ...] = (2,)
     seed: int = 0
+    members: int = 1
 
     def __post_init__(self) -> None:
         check_feature_names(self.features)
+        if not 1 <= int(self.members) <= MAX_MEMBERS:
+            raise InvalidParameter(f"members must be 1..{MAX_MEMBERS}, got {self.members}")
         if any(not 2 <= int(k) <= 8 for k in self.coarse_copies) or (
                 list(self.coarse_copies) != sorted(set(self.coarse_copies))):
             raise InvalidParameter(
@@ -107,7 +124,7 @@ class FusedConfig:
         return FusedMLPClassifier(
             hidden=self.hidden, epochs=self.epochs, batch_size=self.batch_size,
             learning_rate=self.learning_rate, l2=self.l2,
-            class_weight_power=self.class_weight_power, seed=self.seed,
+            class_weight_power=self.class_weight_power, seed=self.seed, members=self.members,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -115,7 +132,41 @@ class FusedConfig:
         d["hidden"] = list(self.hidden)
         d["features"] = list(self.features)
         d["coarse_copies"] = list(self.coarse_copies)
+        if self.members == 1:
+            del d["members"]  # one network: as every model of before the option records it
         return d
+
+
+def _side_by_side(
+    coefs: Sequence[Sequence[F64]], intercepts: Sequence[Sequence[F64]]
+) -> tuple[list[F64], list[F64]]:
+    """One ReLU network computing the mean output of several of the same shape (per member
+    ``coefs``/``intercepts`` as scikit-learn holds them: (in, out) matrices and (out,)
+    biases): first layers side by side, inner layers block-diagonal, last layers stacked and
+    averaged. One member is returned as it is."""
+    n = len(coefs)
+    if n == 1:
+        return list(coefs[0]), list(intercepts[0])
+    depth = len(coefs[0])
+    out_w: list[F64] = []
+    out_b: list[F64] = []
+    for i in range(depth):
+        ws = [c[i] for c in coefs]
+        bs = [b[i] for b in intercepts]
+        if i == depth - 1:
+            w = np.vstack(ws) / n
+            b = np.mean(bs, axis=0)
+        elif i == 0:
+            w, b = np.hstack(ws), np.concatenate(bs)
+        else:
+            rows, cols = ws[0].shape
+            w = np.zeros((rows * n, cols * n))
+            for k, wk in enumerate(ws):
+                w[k * rows:(k + 1) * rows, k * cols:(k + 1) * cols] = wk
+            b = np.concatenate(bs)
+        out_w.append(w)
+        out_b.append(b)
+    return out_w, out_b
 
 
 class FusedMLPClassifier:
@@ -123,11 +174,24 @@ class FusedMLPClassifier:
 
     Hyper-parameters: ``hidden`` layer widths, ``epochs`` of Adam with mini-batches of
     ``batch_size`` and step ``learning_rate``, L2 penalty ``l2``, class weights
-    ``(n / (K n_c)) ** class_weight_power`` (1: balanced, 0: none), ``seed``.
+    ``(n / (K n_c)) ** class_weight_power`` (1: balanced, 0: none), ``seed``, ``members``.
+
+    ``members`` networks are trained on the same standardised rows with seeds ``seed``,
+    ``seed + 1``, ...; the model's logits are the mean of theirs (so its probabilities are the
+    normalised geometric mean of theirs). That mean is itself one ReLU network, the members
+    side by side: first layers concatenated, inner layers block-diagonal, last layers stacked
+    and divided by ``members`` — what ``coefs_`` holds and the ONNX graph computes (hidden
+    widths ``members`` times ``hidden``). Why (measured, RELLIS OS1-64, held-out 45° blocks,
+    paper protocol, the OS1 model fitted on the scan's blocks; single networks of seeds 0 / 1 /
+    2 against their 3-member average): blocks 38.26 / 38.18 / 37.82 against 38.20, 2x coarser
+    sampling 36.52 / 37.22 / 36.41 against 37.31, the VLP-32C scan (another sensor) 26.32 /
+    24.03 / 28.95 against 28.78: one network's transfer depends on its seed by 5 points, the
+    average's is at the top of that range (see :class:`FusedConfig` for the whole store).
 
     Learned attributes: ``classes_`` (K,) int64 label ids, ``class_counts_`` (K,) int64
     training rows per class, ``mean_``/``scale_`` (F,) float64 standardisation,
-    ``coefs_``/``intercepts_`` per layer (float32), ``n_features_in_``, ``loss_curve_``.
+    ``coefs_``/``intercepts_`` per layer of the averaged network (float32),
+    ``n_features_in_``, ``loss_curve_`` (the members' mean training loss per epoch).
     """
 
     def __init__(
@@ -139,6 +203,7 @@ class FusedMLPClassifier:
         l2: float = 1e-4,
         class_weight_power: float = 0.5,
         seed: int = 0,
+        members: int = 1,
     ) -> None:
         self.hidden = hidden
         self.epochs = epochs
@@ -147,6 +212,7 @@ class FusedMLPClassifier:
         self.l2 = l2
         self.class_weight_power = class_weight_power
         self.seed = seed
+        self.members = members
 
     def get_params(self) -> dict[str, Any]:
         """Hyper-parameters (as scikit-learn's ``get_params``)."""
@@ -154,6 +220,7 @@ class FusedMLPClassifier:
             "hidden": tuple(int(h) for h in self.hidden), "epochs": self.epochs,
             "batch_size": self.batch_size, "learning_rate": self.learning_rate, "l2": self.l2,
             "class_weight_power": self.class_weight_power, "seed": self.seed,
+            "members": self.members,
         }
 
     def _validate_params(self) -> None:
@@ -167,6 +234,8 @@ class FusedMLPClassifier:
             raise InvalidParameter(f"l2 must be >= 0, got {self.l2}")
         if not (0 <= self.class_weight_power <= 1):
             raise InvalidParameter("class_weight_power must be in [0, 1]")
+        if not 1 <= int(self.members) <= MAX_MEMBERS:
+            raise InvalidParameter(f"members must be 1..{MAX_MEMBERS}, got {self.members}")
 
     @staticmethod
     def _check_x(X: npt.ArrayLike, n_features: int | None = None) -> F64:
@@ -198,25 +267,33 @@ class FusedMLPClassifier:
         scale = np.where(scale > 1e-6, scale, 1.0)
         w_class = (counts.sum() / (classes.size * counts)) ** float(self.class_weight_power)
         weights = w_class[np.searchsorted(classes, labels)]
-        net = MLPClassifier(
-            hidden_layer_sizes=tuple(int(h) for h in self.hidden), activation="relu",
-            alpha=float(self.l2), batch_size=int(self.batch_size),
-            learning_rate_init=float(self.learning_rate), max_iter=int(self.epochs),
-            shuffle=True, random_state=int(self.seed), tol=0.0, n_iter_no_change=10**9,
-        )
-        with warnings.catch_warnings():
-            # max_iter is the epoch budget: reaching it is the plan, not a convergence issue.
-            warnings.simplefilter("ignore")
-            net.fit((x - mean) / scale, labels, sample_weight=weights)
-        self._net = net
+        nets = []
+        for k in range(int(self.members)):
+            net = MLPClassifier(
+                hidden_layer_sizes=tuple(int(h) for h in self.hidden), activation="relu",
+                alpha=float(self.l2), batch_size=int(self.batch_size),
+                learning_rate_init=float(self.learning_rate), max_iter=int(self.epochs),
+                shuffle=True, random_state=int(self.seed) + k, tol=0.0,
+                n_iter_no_change=10**9,
+            )
+            with warnings.catch_warnings():
+                # max_iter is the epoch budget: reaching it is the plan, not a convergence
+                # issue.
+                warnings.simplefilter("ignore")
+                net.fit((x - mean) / scale, labels, sample_weight=weights)
+            nets.append(net)
         self.classes_ = classes.astype(np.int64)
         self.class_counts_ = counts.astype(np.int64)
         self.mean_ = mean
         self.scale_ = scale
-        self.coefs_ = [np.asarray(c, dtype=np.float32) for c in net.coefs_]
-        self.intercepts_ = [np.asarray(b, dtype=np.float32) for b in net.intercepts_]
+        coefs, intercepts = _side_by_side(
+            [[np.asarray(c, dtype=np.float64) for c in n.coefs_] for n in nets],
+            [[np.asarray(b, dtype=np.float64) for b in n.intercepts_] for n in nets])
+        self.coefs_ = [c.astype(np.float32) for c in coefs]
+        self.intercepts_ = [b.astype(np.float32) for b in intercepts]
         self.n_features_in_ = int(x.shape[1])
-        self.loss_curve_ = [float(v) for v in net.loss_curve_]
+        self.loss_curve_ = [float(v) for v in
+                            np.mean([n.loss_curve_ for n in nets], axis=0)]
         return self
 
     def _require_fitted(self) -> None:
@@ -224,15 +301,17 @@ class FusedMLPClassifier:
             raise NotFitted("the fused classifier is not fitted yet; call fit first")
 
     def predict_proba(self, X: npt.ArrayLike) -> F32:
-        """(M, K) float32 class probabilities (columns in ``classes_`` order)."""
-        self._require_fitted()
-        x = self._check_x(X, self.n_features_in_)
-        p = self._net.predict_proba((x - self.mean_) / self.scale_)
-        return np.asarray(p, dtype=np.float32)
+        """(M, K) float32 class probabilities (columns in ``classes_`` order): the softmax of
+        :meth:`predict_logits` (one network: scikit-learn's own probabilities)."""
+        z = self.predict_logits(X).astype(np.float64)
+        z -= z.max(axis=1, keepdims=True)
+        p = np.exp(z)
+        return (p / p.sum(axis=1, keepdims=True)).astype(np.float32)
 
     def predict_logits(self, X: npt.ArrayLike) -> F32:
         """(M, K) float32 logits, exactly what the ONNX export computes (softmax of them is
         :meth:`predict_proba`; binary models: [0, z])."""
+        self._require_fitted()
         x = self._check_x(X, self.n_features_in_)
         h = x
         layers = self._folded_layers()
@@ -423,9 +502,13 @@ def fused_manifest(
         "smoothing": cfg.smoothing.to_dict(),
         "architecture": {
             "type": "mlp",
-            "layers": [len(cfg.features), *(int(h) for h in cfg.hidden), len(class_ids)],
+            "layers": [len(cfg.features), *(int(h) * cfg.members for h in cfg.hidden),
+                       len(class_ids)],
             "activation": "relu", "output": "logits (softmax gives the probabilities)",
             "standardisation": "folded into the first layer",
+            **({"members": cfg.members,
+                "members_combined": "the mean of the members' logits, as one network (the "
+                                    "members side by side)"} if cfg.members > 1 else {}),
         },
         "training": cfg.to_dict(),
         "training_data": list(training_data),

@@ -211,6 +211,8 @@ def _base_fused_config(base: Segmenter) -> FusedConfig:
             min_class_rows=int(t.get("min_class_rows", 400)),
             features=base.fused.names, params=base.fused.params,
             smoothing=base.fused.smoothing, seed=int(t.get("seed", 0)),
+            # A model of before the ensembles is one network.
+            members=int(t.get("members", 1)),
             # A model of before the coarse copies was fitted without them.
             coarse_copies=tuple(int(k) for k in t.get("coarse_copies", ())),
         )

@@ -134,7 +134,8 @@ def test_fit_fused_caps_rows_per_class_and_writes_a_manifest() -> None:
     cfg = FusedConfig(hidden=(4,), epochs=2, max_rows_per_class=100,
                       features=("log_irr", "sqrt_range", "normal_z", "win_fill"))
     est = fit_fused([(x, y)], cfg)
-    assert est._net.t_ == 300 * 2  # 100 rows of each class, 2 epochs
+    assert est.class_counts_.tolist() == [100, 100, 100]  # 100 rows of each class
+    assert len(est.loss_curve_) == 2  # epochs
     m = fused_manifest(est, cfg, training_data=["blobs"], metrics={"x": 1})
     assert m["format"] == FUSED_FORMAT
     assert m["features"]["names"] == list(cfg.features)
@@ -146,3 +147,54 @@ def test_fit_fused_caps_rows_per_class_and_writes_a_manifest() -> None:
         fit_fused([], cfg)
     with pytest.raises(InvalidParameter, match="none of the uploaded points"):
         fit_fused([(x[:0], y[:0])], cfg)
+
+
+def test_side_by_side_network_computes_the_members_mean() -> None:
+    """Two hidden layers, three members: the merged network's output is their mean."""
+    from app.fitting.fused_train import _side_by_side
+
+    gen = np.random.default_rng(3)
+    shapes = [(5, 4), (4, 3), (3, 2)]
+    coefs = [[gen.normal(size=s) for s in shapes] for _ in range(3)]
+    biases = [[gen.normal(size=s[1]) for s in shapes] for _ in range(3)]
+    x = gen.normal(size=(50, 5))
+
+    def run(ws: list[np.ndarray], bs: list[np.ndarray]) -> np.ndarray:
+        h = x
+        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+            h = h @ w + b
+            if i < len(ws) - 1:
+                h = np.maximum(h, 0.0)
+        return h
+
+    merged_w, merged_b = _side_by_side(coefs, biases)
+    assert [w.shape for w in merged_w] == [(5, 12), (12, 9), (9, 2)]
+    want = np.mean([run(c, b) for c, b in zip(coefs, biases, strict=True)], axis=0)
+    np.testing.assert_allclose(run(merged_w, merged_b), want, atol=1e-12)
+
+
+@pytest.mark.parametrize("labels", [[3, 4, 17], [3, 4]])
+def test_members_are_the_seeds_in_a_row_and_export_as_one_network(
+        labels: list[int]) -> None:
+    """members=3, seed 5: the logits are the mean of the networks of seeds 5, 6 and 7
+    (multi-class and binary), and the ONNX graph computes them."""
+    from app.pipeline.fused import FusedModel
+
+    x, y = blobs()
+    keep = np.isin(y, labels)
+    x, y = x[keep], y[keep]
+    ens = FusedMLPClassifier(hidden=(8,), epochs=5, seed=5, members=3).fit(x, y)
+    singles = [FusedMLPClassifier(hidden=(8,), epochs=5, seed=s).fit(x, y) for s in (5, 6, 7)]
+    want = np.mean([m.predict_logits(x) for m in singles], axis=0)
+    np.testing.assert_allclose(ens.predict_logits(x), want, atol=1e-5)
+    assert ens.coefs_[0].shape == (4, 24)
+    probs = ens.predict_proba(x)
+    np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
+    cfg = FusedConfig(features=("log_irr", "log_rho", "normal_z", "height_fine"), hidden=(8,),
+                      members=3)
+    manifest = fused_manifest(ens, cfg, training_data=["blobs"])
+    assert manifest["architecture"]["layers"] == [4, 24, len(labels)]
+    onnx_model = FusedModel.from_bytes(ens.to_onnx(manifest))
+    np.testing.assert_allclose(onnx_model.predict_proba(x), probs, atol=1e-4)
+    with pytest.raises(InvalidParameter, match="members"):
+        FusedConfig(members=0)
