@@ -171,8 +171,7 @@ async def refit(settings: Settings, job: RefitJob) -> FittedVersion:
 
 async def register(settings: Settings, job: ProfileJob) -> tuple[dict[str, bytes], dict[str, Any]]:
     """Build a registration with paired scans where it cannot stall the event loop."""
-    files, report = await _off_loop(settings, run_profile_job, job)
-    return files, report
+    return await _off_loop(settings, run_profile_job, job)
 
 
 async def _off_loop(settings: Settings, run: Callable[[Job], Result], job: Job) -> Result:

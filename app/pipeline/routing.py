@@ -43,6 +43,8 @@ from app.sensors.structure import (
 
 #: How to register a sensor, appended to every refusal (the details are in ``candidates``).
 REGISTER_HINT = "register the sensor with POST /profiles or lidarseg profiles create"
+#: What to do about coordinates that cannot be metres from the sensor (e.g. millimetres).
+METRES_HINT = "send coordinates in metres in the sensor's frame"
 #: Longest refusal message: one sentence a user can act on; the numbers go to ``candidates``.
 MAX_MESSAGE_CHARS = 300
 
@@ -90,8 +92,8 @@ class Assessment:
     @property
     def distance_problem(self) -> str:
         """Why the coordinates are not metres from this sensor, with what to do."""
-        return (f"{self.distance_seen}, beyond its {self.max_range_m:g} m range: send "
-                "coordinates in metres in the sensor's frame (millimetres / 1000)")
+        return (f"{self.distance_seen}, beyond its {self.max_range_m:g} m range: "
+                f"{METRES_HINT} (millimetres / 1000)")
 
     def candidate(self) -> dict[str, Any]:
         """The ``candidates`` entry of a refusal."""
@@ -214,8 +216,8 @@ def route(
     if not any(a.distance_ok for a in found):
         # The most actionable problem (and one the beams cannot show: they are angles).
         raise NoMatchingProfile(
-            _fit(f"{found[0].distance_seen}, beyond every profile's range: send coordinates "
-                 "in metres in the sensor's frame (millimetres / 1000, centimetres / 100)"),
+            _fit(f"{found[0].distance_seen}, beyond every profile's range: {METRES_HINT} "
+                 "(millimetres / 1000, centimetres / 100)"),
             [a.candidate() for a in found],
         )
     raise NoMatchingProfile(
@@ -246,14 +248,13 @@ def check_explicit(
     if structure.returns == 0 or evidence.count == 0:
         return _decision(name, "explicit", structure)
     a = assess(name, profile, structure, scan, evidence, check_units=intensity_scale is None)
-    # (what the profile expects, what was measured against it), the structure first.
     if not a.distance_ok:
         raise NoMatchingProfile(
             _fit(f"{a.distance_seen}, beyond the {a.max_range_m:g} m range of profile "
-                 f"{name!r}: send coordinates in metres in the sensor's frame "
-                 "(millimetres / 1000)"),
+                 f"{name!r}: {METRES_HINT} (millimetres / 1000)"),
             [a.candidate()],
         )
+    # (what the profile expects, what was measured against it), the structure first.
     problems: list[tuple[str, str]] = []
     if a.structure is not None and a.structure.ok is False:
         assert a.layout is not None
