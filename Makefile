@@ -82,7 +82,9 @@ typecheck: install-test
 # Rebuild the default model_store/ from the shared data with the project's own code: fitted
 # into a fresh folder (versions start at 1) that replaces the old one only when the fit succeeded.
 # Single-threaded BLAS: the fits are then repeatable bit for bit (tests/test_model_store.py
-# refits in the same environment and compares every file with the shipped store).
+# refits in the same environment and compares every file with the shipped store). The fits run
+# on one Dask worker process per core (build_store --workers, default the usable cores); the
+# bytes do not depend on how many.
 FIT_ENV := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 model-store: install-test
 	rm -rf $(STORE).new

@@ -1,6 +1,10 @@
 """``make model-store``: fit every default profile from ../shared/data with the project's code.
 
-    python -m app.fitting.build_store --data ../shared/data --store model_store
+    python -m app.fitting.build_store --data ../shared/data --store model_store [--workers N]
+
+The fits run on a Dask ``LocalCluster`` of ``--workers`` single-threaded processes (default:
+the usable cores; 1: in this process). Every fit is seeded and single-threaded, so the store's
+bytes do not depend on N (on 2 cores: 6 min 55 s with 2 workers, 14 min 54 s in one process).
 
 Three labelled recordings, three sensors:
 
@@ -32,6 +36,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -41,7 +46,8 @@ from typing import Any
 import numpy as np
 
 from app.datasets import semantickitti
-from app.errors import BadInput, LidarSegError
+from app.errors import BadInput, InvalidParameter, LidarSegError
+from app.fitting.cluster import InProcessMapper, ScanMapper, make_mapper
 from app.fitting.fused_train import FusedConfig
 from app.fitting.labelled import LabelledScan, point_features, prepare
 from app.fitting.profile_fit import DEFAULT_FUSED, FittedVersion, fit_reference_version
@@ -135,8 +141,14 @@ def score_model_on(
     return out
 
 
-def build(data: Path, store_root: Path, *, activate: bool = True) -> dict[str, Any]:
-    """Fit and publish the three default profiles; returns what was published."""
+def build(data: Path, store_root: Path, *, activate: bool = True,
+          mapper: ScanMapper | None = None) -> dict[str, Any]:
+    """Fit and publish the three default profiles; returns what was published.
+
+    ``mapper``: where the fused fits' per-scan work and fold models run (default in this
+    process). The models do not depend on it: every fit is single-threaded and seeded.
+    """
+    mapper = mapper or InProcessMapper()
     kitti_files = [(f"{f}.bin", f"{f}.label") for f in KITTI_FRAMES]
     for rel in (OS1_SCAN, OS1_LABELS, VLP_SCAN, VEL2OS1, *(p for f in kitti_files for p in f)):
         if not (data / rel).exists():
@@ -148,7 +160,7 @@ def build(data: Path, store_root: Path, *, activate: bool = True) -> dict[str, A
     # --- Ouster OS1-64: the reference profile, from its own recording.
     (os_scan, os_labels), = load_pairs([(str(data / OS1_SCAN), str(data / OS1_LABELS))])
     os_fit = fit_reference_version(ouster, [(os_scan, os_labels)], sources=[OS1_SCAN],
-                                   interleaved=True)
+                                   interleaved=True, mapper=mapper)
     os_files = dict(os_fit.files)
 
     # --- Velodyne VLP-32C: Q(r) on the paired scans, fused model on the transferred labels.
@@ -162,7 +174,7 @@ def build(data: Path, store_root: Path, *, activate: bool = True) -> dict[str, A
                     [(os_scan, os_labels, vel_scan, vel_labels)], sources=[source],
                     take_reference_parts=True)
     vel_fit = refit_fused(q_fit.files, [(vel_scan, vel_labels)], sources=[source],
-                          cfg=VELODYNE_FUSED)
+                          cfg=VELODYNE_FUSED, mapper=mapper)
     vel_fit.report = q_fit.report | {
         k: vel_fit.report[k] for k in ("fused_model", "classifier_selection",
                                        "min_confidence_selection", "validation")
@@ -181,7 +193,7 @@ def build(data: Path, store_root: Path, *, activate: bool = True) -> dict[str, A
                      take_reference_parts=True, fitter=kitti_q_fitter(), paired=False)
     kitti_sources = [f"{s} (SemanticKITTI ids mapped to RELLIS-3D)" for s, _ in kitti_files]
     hdl_fit = refit_fused(kq_fit.files, kitti, sources=kitti_sources, cfg=HDL64E_FUSED,
-                          ontology="semantickitti")
+                          ontology="semantickitti", mapper=mapper)
     hdl_fit.report = kq_fit.report | {
         k: hdl_fit.report[k] for k in ("fused_model", "classifier_selection",
                                        "min_confidence_selection", "validation")
@@ -211,9 +223,9 @@ def build(data: Path, store_root: Path, *, activate: bool = True) -> dict[str, A
         velodyne.name: Upload([(vel_scan, vel_labels)], [source], "rellis", VELODYNE_FUSED),
         hdl.name: Upload(list(kitti), kitti_sources, "semantickitti", HDL64E_FUSED),
     }
-    _select_coarse_copies(fits, uploads)
+    _select_coarse_copies(fits, uploads, mapper)
     # The VLP-32C's labels are the Ouster scan's, transferred: never pooled with it.
-    _pooled(fits, recordings, {k: v for k, v in uploads.items() if k != velodyne.name})
+    _pooled(fits, recordings, {k: v for k, v in uploads.items() if k != velodyne.name}, mapper)
     for name, fit in fits.items():  # after pooling: the held-out recordings of what ships
         fit.report["held_out_recordings"] = {
             "computed_on": "held-out recordings: the model as it ships run on each other "
@@ -269,7 +281,8 @@ def keep_coarse_copies(with_copies: dict[str, Any], without: dict[str, Any]) -> 
             and _coarser_mean(with_copies) > _coarser_mean(without))
 
 
-def _select_coarse_copies(fits: dict[str, FittedVersion], uploads: dict[str, Upload]) -> None:
+def _select_coarse_copies(fits: dict[str, FittedVersion], uploads: dict[str, Upload],
+                          mapper: ScanMapper) -> None:
     """Refit each profile's fused model without coarse copies (``FusedConfig.coarse_copies``)
     on the same held-out blocks, ship the better by :data:`COPIES_MAX_LOSS`'s rule and record
     both in the report's ``coarse_copies_selection`` (``uploads[name].cfg`` becomes the
@@ -280,7 +293,8 @@ def _select_coarse_copies(fits: dict[str, FittedVersion], uploads: dict[str, Upl
             continue
         plain = dataclasses.replace(up.cfg, coarse_copies=())
         other = refit_fused({k: v for k, v in fit.files.items() if k != "checksums.json"},
-                            up.pairs, cfg=plain, ontology=up.ontology, sources=up.sources)
+                            up.pairs, cfg=plain, ontology=up.ontology, sources=up.sources,
+                            mapper=mapper)
         own, without = fit.report["validation"], other.report["validation"]
         scores = {label: {"paper_protocol_miou": _paper_miou(v),
                           "coarser_sampling_mean_miou": round(_coarser_mean(v), 2)}
@@ -308,7 +322,7 @@ def _select_coarse_copies(fits: dict[str, FittedVersion], uploads: dict[str, Upl
 
 def _pooled(
     fits: dict[str, FittedVersion], recordings: dict[str, LabelledRecording],
-    uploads: dict[str, Upload],
+    uploads: dict[str, Upload], mapper: ScanMapper,
 ) -> None:
     """Measure, on each recording's held-out blocks, a fused model whose training data also
     holds every labelled point of the other sensors' recordings, and record it in the report's
@@ -322,7 +336,7 @@ def _pooled(
                  for pf, d in zip(point_features(rec.data, up.cfg), rec.data, strict=True)]
         pooled = refit_fused(
             {k: v for k, v in fit.files.items() if k != "checksums.json"}, up.pairs,
-            cfg=up.cfg, ontology=up.ontology, extra=extra, sources=up.sources,
+            cfg=up.cfg, ontology=up.ontology, extra=extra, sources=up.sources, mapper=mapper,
         )
         own = fit.report["validation"]["fused_smoothed"]
         more = pooled.report["validation"]["fused_smoothed"]
@@ -348,9 +362,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--data", default="../shared/data")
     p.add_argument("--store", default="model_store")
     p.add_argument("--no-activate", action="store_true")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes for the fits (a dask LocalCluster; default: the "
+                   "cores this process may use; 1: everything in this process). The store's "
+                   "bytes do not depend on it")
     args = p.parse_args(argv)
+    workers = args.workers if args.workers is not None else len(os.sched_getaffinity(0))
     try:
-        result = build(Path(args.data), Path(args.store), activate=not args.no_activate)
+        if workers < 1:
+            raise InvalidParameter(f"--workers must be >= 1, got {workers}")
+        mapper = make_mapper(workers if workers > 1 else None)
+        try:
+            result = build(Path(args.data), Path(args.store), activate=not args.no_activate,
+                           mapper=mapper)
+        finally:
+            mapper.close()
     except LidarSegError as exc:
         print(f"build_store: error: {exc}", file=sys.stderr)
         return 2

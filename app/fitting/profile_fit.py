@@ -31,6 +31,7 @@ import numpy.typing as npt
 
 from app.errors import InvalidParameter
 from app.fitting.alpha_train import AlphaNetRegressor, alpha_ground_truth
+from app.fitting.cluster import ScanMapper
 from app.fitting.fused_stream import FusedPlan, fit_fused_streaming, fused_model_entry
 from app.fitting.fused_train import FusedConfig
 from app.fitting.labelled import (
@@ -281,6 +282,7 @@ def fit_reference_version(
     fused: FusedConfig | None = DEFAULT_FUSED,
     classifier: Selection = "auto",
     interleaved: bool = False,
+    mapper: ScanMapper | None = None,
 ) -> FittedVersion:
     """A complete reference-sensor version (Ouster): α network, mode table, fused model, report.
 
@@ -289,6 +291,8 @@ def fit_reference_version(
     mode table only); the fused model's ``min_confidence`` is selected on them too
     (:func:`select_min_confidence`). ``interleaved`` also scores the fused model on the
     earlier interleaved sectors (``validation_interleaved``, for comparison only).
+    ``mapper``: where the fused fits' per-scan work and fold models run (default in this
+    process; the models do not depend on it).
     """
     t0 = time.perf_counter()
     data = prepare(profile, pairs, sources)
@@ -303,7 +307,8 @@ def fit_reference_version(
     if fused is not None:
         # The fused model through the streaming fit every other fused fit uses, on the same
         # held-out blocks (one recording: blocks within it).
-        fused_fit = fit_fused_streaming(FusedPlan(profile, None, fused, folds), items)
+        fused_fit = fit_fused_streaming(FusedPlan(profile, None, fused, folds), items,
+                                        mapper=mapper)
         validation.update({k: v for k, v in fused_fit.validation.items()
                            if k not in ("method", "computed_on", "protocol", "models")})
         validation["models"].update(fused_fit.validation["models"])
@@ -364,7 +369,8 @@ def fit_reference_version(
     }
     if interleaved and fused is not None:
         report["validation_interleaved"] = fit_fused_streaming(
-            FusedPlan(profile, None, fused, INTERLEAVED), items, final=False).validation
+            FusedPlan(profile, None, fused, INTERLEAVED), items, final=False,
+            mapper=mapper).validation
     report["plots"] = collect_plot_data(
         data, rhos, alpha_model=net, alpha_bin_width_m=cfg.bin_width_m,
         alpha_min_range_m=cfg.min_range_m, alpha_max_range_m=cfg.max_range_m,

@@ -3,11 +3,12 @@ checked by tests/test_model_store.py)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import pytest
 
-from app.fitting.build_store import COPIES_MAX_LOSS, keep_coarse_copies
+from app.fitting.build_store import COPIES_MAX_LOSS, keep_coarse_copies, main
 
 
 def _validation(blocks: float, coarse: tuple[float, ...] | None) -> dict[str, Any]:
@@ -30,3 +31,11 @@ def test_coarse_copies_are_kept_by_the_one_point_rule(
         without: tuple[float, tuple[float, ...] | None], keep: bool) -> None:
     assert COPIES_MAX_LOSS == 1.0
     assert keep_coarse_copies(_validation(*with_copies), _validation(*without)) is keep
+
+
+def test_workers_below_one_is_exit_2_before_anything_is_fitted(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    store = tmp_path / "store"
+    assert main(["--data", str(tmp_path), "--store", str(store), "--workers", "0"]) == 2
+    assert "--workers must be >= 1, got 0" in capsys.readouterr().err
+    assert not store.exists()
