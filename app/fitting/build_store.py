@@ -4,7 +4,8 @@
 
 The fits run on a Dask ``LocalCluster`` of ``--workers`` single-threaded processes (default:
 the usable cores; 1: in this process). Every fit is seeded and single-threaded, so the store's
-bytes do not depend on N (on 2 cores: 6 min 55 s with 2 workers, 14 min 54 s in one process).
+bytes do not depend on N (on 2 cores: 19 min 57 s with 2 workers, 43.5 min in one process;
+with one network per fused model instead of three, 6 min 55 s and 14 min 54 s).
 
 Three labelled recordings, three sensors:
 
@@ -50,7 +51,12 @@ from app.errors import BadInput, InvalidParameter, LidarSegError
 from app.fitting.cluster import InProcessMapper, ScanMapper, make_mapper
 from app.fitting.fused_train import FusedConfig
 from app.fitting.labelled import LabelledScan, point_features, prepare
-from app.fitting.profile_fit import DEFAULT_FUSED, FittedVersion, fit_reference_version
+from app.fitting.profile_fit import (
+    DEFAULT_FUSED,
+    STORE_MEMBERS,
+    FittedVersion,
+    fit_reference_version,
+)
 from app.fitting.protocols import ProtocolScorers
 from app.fitting.qr import QFitter
 from app.fitting.refit import refit_fused, refit_q
@@ -72,11 +78,11 @@ TRANSFER_MAX_DISTANCE_M = 0.5
 #: beams (measured on the VLP-32C's transferred labels, earlier interleaved-sector protocol:
 #: 1024 bins 49.5 mIoU, 512 bins 46.1; k-nearest-neighbour windows 50.6 but ~140 ms of KD-tree
 #: search per 37k-point scan against ~7 ms for the projection).
-VELODYNE_FUSED = FusedConfig(params=FeatureParams(target_cols=1024))
+VELODYNE_FUSED = FusedConfig(params=FeatureParams(target_cols=1024), members=STORE_MEMBERS)
 #: The HDL-64E's: the same windows on every transferable feature (see
 #: ``app.pipeline.features.TRANSFERABLE_FEATURES`` for the measurement).
 HDL64E_FUSED = FusedConfig(features=TRANSFERABLE_FEATURES,
-                           params=FeatureParams(target_cols=1024))
+                           params=FeatureParams(target_cols=1024), members=STORE_MEMBERS)
 def kitti_q_fitter() -> QFitter:
     """Q(r) of the HDL-64E from unpaired scenes: the two classes both datasets have (RELLIS
     grass and tree, KITTI terrain and vegetation/trunk), 6-40 m (KITTI has few returns of

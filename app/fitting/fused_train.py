@@ -78,15 +78,9 @@ class FusedConfig:
         objects as at k times their range; :mod:`app.fitting.augment`). Copies are training
         data; their held-out parts are scored only in the ``coarser_sampling`` protocol.
     members: networks trained on the same rows with seeds ``seed``, ``seed + 1``, ...; the
-        model is their average (see :class:`FusedMLPClassifier`). The shipped profiles use 1.
-        Measured with 3 (``make model-store`` with ``members=3``, every number held out): OS1
-        blocks 38.28 -> 38.62, all-labelled 36.36 -> 36.73, 2x / 3x coarser sampling 36.52 /
-        34.65 -> 38.27 / 36.27, the OS1 model on the VLP-32C scan 26.04 -> 26.53; VLP-32C
-        blocks 30.25 -> 31.10 (its model on the OS1 scan 34.89 -> 34.34); HDL-64E blocks 47.75
-        -> 48.77 (KITTI vegetation 62.47 -> 63.69, terrain 14.92 -> 14.67). Not the default
-        yet: the members are fitted one after another, so the store build took 43.5 min
-        instead of 15 (and a fused refit three times as long); fitting them in parallel is
-        the next step.
+        model is their average (see :class:`FusedMLPClassifier`). The shipped profiles use 3
+        (``app.fitting.profile_fit.STORE_MEMBERS``, where the measurement is); the default
+        here stays 1, the cheapest fit, for quick experiments and the tests.
     """
 
     hidden: tuple[int, ...] = (32,)
@@ -186,7 +180,8 @@ class FusedMLPClassifier:
     2 against their 3-member average): blocks 38.26 / 38.18 / 37.82 against 38.20, 2x coarser
     sampling 36.52 / 37.22 / 36.41 against 37.31, the VLP-32C scan (another sensor) 26.32 /
     24.03 / 28.95 against 28.78: one network's transfer depends on its seed by 5 points, the
-    average's is at the top of that range (see :class:`FusedConfig` for the whole store).
+    average's is at the top of that range (``app.fitting.profile_fit.STORE_MEMBERS`` for the
+    whole store).
 
     Learned attributes: ``classes_`` (K,) int64 label ids, ``class_counts_`` (K,) int64
     training rows per class, ``mean_``/``scale_`` (F,) float64 standardisation,

@@ -63,8 +63,15 @@ from app.reports.stats import collect_plot_data
 from app.scan import Scan
 
 Selection = Literal["auto", "modes", "fused"]
+#: Networks averaged in every fused model of the default store (``FusedConfig.members``).
+#: Measured on the whole store against one network (held-out blocks, paper protocol): OS1-64
+#: 38.28 -> 38.62 (2x/3x coarser sampling 36.52/34.65 -> 38.27/36.27), VLP-32C 30.25 -> 31.10,
+#: HDL-64E 47.75 -> 48.77; the OS1 model on the VLP-32C recording 26.04 -> 26.53. Three members
+#: of 20 epochs each (one network's fitting time) lose instead: OS1 blocks 37.54, 3x 32.75.
+#: Costs ~1.7 ms per OS1-64 scan in process (11.8 -> 13.5 ms p50) and three times the fit.
+STORE_MEMBERS = 3
 #: The fused configuration of the default store (see ``app.fitting.fused_train``).
-DEFAULT_FUSED = FusedConfig()
+DEFAULT_FUSED = FusedConfig(members=STORE_MEMBERS)
 
 
 @dataclass

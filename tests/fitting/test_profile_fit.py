@@ -157,7 +157,7 @@ def test_fused_beats_the_mode_table_on_rellis(rellis_os1: tuple[Path, Path]) -> 
                                uploaded_items([(scan, labels)]), final=False).validation
     modes = val["alpha_model"]["paper_protocol"]["miou"]
     fused = val["fused_smoothed"]["paper_protocol"]["miou"]
-    # held-out blocks (the shipped config validates at 38.4 against 14.3: report.json)
+    # held-out blocks (the shipped config validates at 38.6 against 14.3: report.json)
     assert fused > modes + 15, (fused, modes)
     assert val["fused_smoothed"]["all_ranges"]["miou"] > val["alpha_model"]["all_ranges"]["miou"]
     # all-labelled scores every labelled return beyond 6 m, concrete and fence included

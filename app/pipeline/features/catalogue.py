@@ -87,9 +87,9 @@ POSITION_FEATURES: tuple[str, ...] = ("sqrt_range", "height_above_sensor_ground"
 #: The default feature set of a fused model: the catalogue without the position features, the
 #: covariance shape features, ``win_range_std`` and ``win_normal_coherence``. Chosen on the
 #: protocols that measure transfer (``make feature-audit``: 8 held-out 45° blocks with a 3°
-#: guard, every labelled class learned, coarse copies, smoothed, paper-protocol mIoU): RELLIS
-#: OS1 blocks 38.28 (with the position features 37.50; whole catalogue 36.44, catalogue
-#: without position 37.55); fitted on SemanticKITTI and run on the RELLIS scan 17.78 (3.30
+#: guard, every labelled class learned, coarse copies, smoothed, one network, paper-protocol
+#: mIoU): RELLIS OS1 blocks 38.28 (with the position features 37.50; whole catalogue 36.44,
+#: catalogue without position 37.55); fitted on SemanticKITTI and run on the RELLIS scan 17.78 (3.30
 #: with the position features, 4.72 whole catalogue, 19.09 catalogue without position, which
 #: costs the shape features' time).
 DEFAULT_FEATURES: tuple[str, ...] = tuple(
@@ -100,8 +100,9 @@ DEFAULT_FEATURES: tuple[str, ...] = tuple(
 #: SemanticKITTI's held-out blocks: vegetation 61.44 IoU, terrain 12.15; the default set
 #: 60.34 / 10.28; the whole catalogue 60.70 / 28.84, but its position features do not carry
 #: over to another recording: 4.72 mIoU on the RELLIS scan against 19.09). The audit fits
-#: with coarse copies; the HDL-64E ships without them (``coarse_copies_selection`` in its
-#: report), and its held-out blocks then score 62.47 / 14.92.
+#: with coarse copies and one network; the HDL-64E ships without them
+#: (``coarse_copies_selection`` in its report) and three networks averaged, and its held-out
+#: blocks then score 63.69 / 14.67.
 TRANSFERABLE_FEATURES: tuple[str, ...] = tuple(
     n for n in FEATURE_NAMES if n not in POSITION_FEATURES
 )
