@@ -17,11 +17,12 @@ WORKDIR /src
 # Dependencies in their own layer (a placeholder package stands in for app/; it has no kernels,
 # so setup.py compiles nothing yet), so editing app/ rebuilds only the last layer instead of
 # downloading open3d and onnxruntime again.
-COPY pyproject.toml setup.py README.md ./
+# constraints.txt: the versions `make test` passed with (the Makefile installs the same).
+COPY pyproject.toml setup.py README.md constraints.txt ./
 # The fit extra too: the admin endpoints (/calibrate/modes|fused|q) refit models in this image
 # (the lidarseg-admin Deployment), and the fused fit needs scikit-learn, skl2onnx and onnx.
 RUN mkdir app && touch app/__init__.py \
- && pip install '.[fit]' \
+ && pip install -c constraints.txt '.[fit]' \
  && pip uninstall -y lidarseg \
  && rm -rf app build ./*.egg-info
 COPY app/ app/

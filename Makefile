@@ -10,9 +10,12 @@ PORT   ?= 8000
 # System libraries open3d needs at import time (Debian package names).
 SYSTEM_LIBS := libusb-1.0-0 libgl1 libgomp1 libegl1
 TEST_SYSTEM_PKGS := chromium fonts-dejavu-core
+# Every dependency's version as last resolved and tested (`make lock` re-resolves them): a fresh
+# machine installs what CI passed with, not whatever the registry holds that day.
+CONSTRAINTS := constraints.txt
 
 .PHONY: bootstrap system-deps build-deps apt-packages test-system-deps venv install install-test serve test lint typecheck \
-        model-store feature-audit bench bench-fit soak screenshots clean docker-build docker-check
+        model-store feature-audit bench bench-fit soak screenshots clean docker-build docker-check lock
 
 # Installs the Debian packages named in $(1) that are missing (root or sudo).
 define apt_install
@@ -51,12 +54,12 @@ $(VENV)/bin/activate:
 # Stamp files so that a changed pyproject.toml, setup.py or kernel source reinstalls (the
 # install compiles app/pipeline/kernels/*.pyx with the machine's C compiler).
 KERNEL_SOURCES := $(wildcard app/pipeline/kernels/*.pyx)
-$(VENV)/.installed: pyproject.toml setup.py $(KERNEL_SOURCES) | $(VENV)/bin/activate
-	$(PIP) install -q -e .
+$(VENV)/.installed: pyproject.toml setup.py $(CONSTRAINTS) $(KERNEL_SOURCES) | $(VENV)/bin/activate
+	$(PIP) install -q -c $(CONSTRAINTS) -e .
 	touch $@
 
-$(VENV)/.installed-test: pyproject.toml setup.py $(KERNEL_SOURCES) | $(VENV)/bin/activate
-	$(PIP) install -q -e '.[test]'
+$(VENV)/.installed-test: pyproject.toml setup.py $(CONSTRAINTS) $(KERNEL_SOURCES) | $(VENV)/bin/activate
+	$(PIP) install -q -c $(CONSTRAINTS) -e '.[test]'
 	touch $@ $(VENV)/.installed
 
 venv: $(VENV)/bin/activate
@@ -122,6 +125,18 @@ docker-check: install-test
 # inside `make test`): fails on any failed request or memory growth beyond noise.
 soak: install-test
 	$(PY) -m bench.soak --clients 8 --duration 60 --store $(STORE) --data $(DATA) --out bench/soak.json
+
+# Re-resolves every dependency within pyproject.toml's ranges in a scratch venv and writes the
+# versions to $(CONSTRAINTS); run `make test` on the result before committing it.
+LOCK_VENV := .lock-venv
+lock: build-deps
+	rm -rf $(LOCK_VENV)
+	$(PYTHON) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/pip install -q --upgrade pip
+	$(LOCK_VENV)/bin/pip install -q '.[test]'
+	{ sed -n '/^#/p' $(CONSTRAINTS); $(LOCK_VENV)/bin/pip freeze --all --exclude-editable | grep -vi -e '^lidarseg' -e '^pip=='; } > $(CONSTRAINTS).new
+	mv $(CONSTRAINTS).new $(CONSTRAINTS)
+	rm -rf $(LOCK_VENV) build
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
