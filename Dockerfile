@@ -11,23 +11,26 @@ RUN apt-get update \
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 # Same path as in the runtime stage: a venv's scripts hard-code their interpreter path.
-RUN python -m venv /opt/venv
+# pip >= 25.3 for --build-constraint (the image's own pip is older).
+RUN python -m venv /opt/venv \
+ && /opt/venv/bin/pip install --upgrade 'pip>=25.3'
 ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /src
 # Dependencies in their own layer (a placeholder package stands in for app/; it has no kernels,
 # so setup.py compiles nothing yet), so editing app/ rebuilds only the last layer instead of
 # downloading open3d and onnxruntime again.
-# constraints.txt: the versions `make test` passed with (the Makefile installs the same).
+# constraints.txt: the versions `make test` passed with (the Makefile installs the same); as
+# the build constraint it also pins the setuptools and Cython that compile the kernels.
 COPY pyproject.toml setup.py README.md constraints.txt ./
 # The fit extra too: the admin endpoints (/calibrate/modes|fused|q) refit models in this image
 # (the lidarseg-admin Deployment), and the fused fit needs scikit-learn, skl2onnx and onnx.
 RUN mkdir app && touch app/__init__.py \
- && pip install -c constraints.txt '.[fit]' \
+ && pip install -c constraints.txt --build-constraint constraints.txt '.[fit]' \
  && pip uninstall -y lidarseg \
  && rm -rf app build ./*.egg-info
 COPY app/ app/
 # Not editable, no test extra.
-RUN pip install --no-deps . && pip check
+RUN pip install --no-deps --build-constraint constraints.txt . && pip check
 
 # ---------------------------------------------------------------- runtime
 FROM python:3.11-slim-bookworm AS runtime

@@ -11,7 +11,8 @@ PORT   ?= 8000
 SYSTEM_LIBS := libusb-1.0-0 libgl1 libgomp1 libegl1
 TEST_SYSTEM_PKGS := chromium fonts-dejavu-core
 # Every dependency's version as last resolved and tested (`make lock` re-resolves them): a fresh
-# machine installs what CI passed with, not whatever the registry holds that day.
+# machine installs what CI passed with, not whatever the registry holds that day. The same file
+# is the build constraint (pip >= 25.3): the kernels compile with the pinned setuptools and Cython.
 CONSTRAINTS := constraints.txt
 
 .PHONY: bootstrap system-deps build-deps apt-packages test-system-deps venv install install-test serve test lint typecheck \
@@ -49,17 +50,17 @@ test-system-deps: system-deps
 
 $(VENV)/bin/activate:
 	$(PYTHON) -m venv $(VENV)
-	$(PIP) install -q --upgrade pip
+	$(PIP) install -q --upgrade 'pip>=25.3'
 
 # Stamp files so that a changed pyproject.toml, setup.py or kernel source reinstalls (the
 # install compiles app/pipeline/kernels/*.pyx with the machine's C compiler).
 KERNEL_SOURCES := $(wildcard app/pipeline/kernels/*.pyx)
 $(VENV)/.installed: pyproject.toml setup.py $(CONSTRAINTS) $(KERNEL_SOURCES) | $(VENV)/bin/activate
-	$(PIP) install -q -c $(CONSTRAINTS) -e .
+	$(PIP) install -q -c $(CONSTRAINTS) --build-constraint $(CONSTRAINTS) -e .
 	touch $@
 
 $(VENV)/.installed-test: pyproject.toml setup.py $(CONSTRAINTS) $(KERNEL_SOURCES) | $(VENV)/bin/activate
-	$(PIP) install -q -c $(CONSTRAINTS) -e '.[test]'
+	$(PIP) install -q -c $(CONSTRAINTS) --build-constraint $(CONSTRAINTS) -e '.[test]'
 	touch $@ $(VENV)/.installed
 
 venv: $(VENV)/bin/activate

@@ -35,6 +35,12 @@ def pins() -> dict[str, Version]:
     return out
 
 
+def build_requirements() -> list[Requirement]:
+    """pyproject.toml's ``[build-system] requires`` (what compiles the kernels)."""
+    build = tomllib.loads((ROOT / "pyproject.toml").read_text())["build-system"]
+    return [Requirement(r) for r in build["requires"]]
+
+
 def project_requirements() -> list[Requirement]:
     """pyproject.toml's dependencies and every extra's (the project's own extras left out)."""
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
@@ -45,10 +51,11 @@ def project_requirements() -> list[Requirement]:
     return [r for r in reqs if canonicalize_name(r.name) != own]
 
 
-def test_constraints_pin_every_requirement_within_its_range() -> None:
+@pytest.mark.parametrize("which", ["project", "build"])
+def test_constraints_pin_every_requirement_within_its_range(which: str) -> None:
     pinned = pins()
-    reqs = project_requirements()
-    assert len(reqs) > 20, "pyproject.toml's requirements were not found"
+    reqs = project_requirements() if which == "project" else build_requirements()
+    assert len(reqs) > (20 if which == "project" else 1), f"no {which} requirements found"
     for req in reqs:
         if req.marker is not None and not req.marker.evaluate():
             continue
@@ -74,6 +81,11 @@ def test_the_makefile_installs_with_the_constraints(target: str) -> None:
     # A changed constraints file reinstalls.
     assert "$(CONSTRAINTS)" in prerequisites, prerequisites
     assert "$(PIP) install" in recipe and "-c $(CONSTRAINTS)" in recipe, recipe
+    # The isolated build that compiles the kernels gets the pinned setuptools and Cython too.
+    assert "--build-constraint $(CONSTRAINTS)" in recipe, recipe
+    # --build-constraint needs pip >= 25.3: the venv's pip is upgraded to at least that.
+    venv = re.search(r"^\$\(VENV\)/bin/activate:.*\n((?:\t.*\n)+)", text, re.MULTILINE)
+    assert venv and "install -q --upgrade 'pip>=25.3'" in venv.group(1), venv
 
 
 def test_the_image_installs_its_dependencies_with_the_constraints() -> None:
@@ -81,9 +93,17 @@ def test_the_image_installs_its_dependencies_with_the_constraints() -> None:
     assert re.search(r"^COPY [^\n]*\bconstraints\.txt\b", text, re.MULTILINE)
     # Every pip install that resolves dependencies (not --no-deps) is constrained.
     installs = re.findall(r"pip install ([^&\\\n]*)", text)
-    resolving = [a for a in installs if "--no-deps" not in a and "--upgrade pip" not in a]
+    resolving = [a for a in installs
+                 if "--no-deps" not in a and not re.match(r"--upgrade '?pip\b", a)]
     assert resolving, installs
     for args in resolving:
         assert "-c constraints.txt" in args, args
+    # Every install that builds the project compiles the kernels with the pinned build tools,
+    # after the venv's pip was upgraded to one that knows --build-constraint.
+    building = [a for a in installs if re.search(r"(^|\s)'?\.(\[\w+\])?'?(\s|$)", a)]
+    assert len(building) == 2, installs
+    for args in building:
+        assert "--build-constraint constraints.txt" in args, args
+    assert text.index("--upgrade 'pip>=25.3'") < text.index("--build-constraint constraints")
     ignored = (ROOT / ".dockerignore").read_text().split()
     assert "constraints.txt" not in ignored

@@ -325,7 +325,8 @@ def test_dockerfile_base_is_python_311_slim_bookworm(dockerfile: list[Instructio
 
 def test_dockerfile_installs_the_package_not_editable(dockerfile: list[Instruction]) -> None:
     installs = [i.args for i in dockerfile if i.keyword == "RUN" and "pip install" in i.args]
-    assert any(re.search(r"pip install (--no-deps )?\.(\s|$)", a) for a in installs), installs
+    assert any(re.search(r"pip install (--no-deps )?(--build-constraint \S+ )?\.(\s|$)", a)
+               for a in installs), installs
     for a in installs:
         assert not re.search(r"pip install[^&]*\s(-e|--editable)\s", a), a
         assert "[test]" not in a, a
