@@ -33,6 +33,8 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from app.errors import InvalidParameter
+
 SensorFamily = Literal["ouster", "velodyne"]
 #: Where a profile's intensity comes from: an Ouster's SIGNAL (photon counts) or REFLECTIVITY
 #: (the sensor's own calibrated 8-bit value) channel, or a Velodyne's intensity byte.
@@ -51,6 +53,18 @@ CLOUD_MIN_BEAM_RETURNS = 20
 DENSE_MIN_COVERAGE = 0.9
 DENSE_MAX_OUTSIDE = 0.01
 SPAN_SLACK_DEG = 1.0
+
+#: Beam elevations lie strictly inside ±90° (degrees): a beam at ±90° points along the spin
+#: axis, where spinning sweeps no ring at all, and beyond it an "elevation" is no angle above
+#: the horizon (the same ray is a smaller elevation half a turn round).
+MAX_ABS_ELEVATION_DEG = 90.0
+#: Least elevation gap (degrees) between two beams of a sensor's own calibration document.
+#: The closest beams of the real tables in ``../shared/data``: Velodyne VLS-128 0.11°, Ouster
+#: OS2-128 0.14°, OS1-128 0.28°, HDL-64E (64e_utexas) 0.34°, OS0-128 0.43° (and 0.21° in the
+#: ROS driver's HDL-64E S3 table, 64e_s3-xiesc.yaml, which is not there). A tenth of the smallest: closer than this no
+#: real sensor puts two beams, and routing could not tell such rows apart (a row matches
+#: within 0.6°, a cloud's return is "at" a beam within a quarter of the gap).
+MIN_BEAM_SEPARATION_DEG = 0.01
 
 
 class BeamLayout(BaseModel):
@@ -84,10 +98,11 @@ class BeamLayout(BaseModel):
         el = np.asarray(self.elevations_deg, dtype=np.float64)
         if el.shape != (self.beams,):
             raise ValueError(f"{self.beams} beams need {self.beams} elevations, got {el.size}")
-        if not np.all(np.isfinite(el)) or np.any(np.abs(el) >= 90):
-            raise ValueError("beam elevations must be finite angles between -90 and 90 degrees")
-        if np.unique(np.round(el, 4)).size < self.beams:
-            raise ValueError("beam elevations must be distinct (one per beam)")
+        # No minimum gap here: a stored profile's layout is loaded as it was registered; the
+        # sensors' documents are held to MIN_BEAM_SEPARATION_DEG when they come in.
+        why = elevations_problem(el, min_separation_deg=0.0)
+        if why is not None:
+            raise ValueError(why)
         if self.azimuth_offsets_deg and len(self.azimuth_offsets_deg) != self.beams:
             raise ValueError(f"{self.beams} beams need {self.beams} azimuth offsets")
         if self.azimuth_offsets_deg and not np.all(
@@ -107,6 +122,41 @@ class BeamLayout(BaseModel):
         el = self.row_elevations()
         cols = f", {self.columns} columns" if self.columns else ""
         return f"{self.model}, {self.beams} beams ({el[0]:+.1f}..{el[-1]:+.1f} deg){cols}"
+
+
+def elevations_problem(
+    elevations_deg: npt.ArrayLike, min_separation_deg: float = MIN_BEAM_SEPARATION_DEG
+) -> str | None:
+    """Why ``elevations_deg`` (degrees, any order) are no real sensor's beams, or None.
+
+    Finite and strictly inside ±:data:`MAX_ABS_ELEVATION_DEG`; distinct (to 1e-4°, one beam
+    per elevation); neighbours at least ``min_separation_deg`` apart. The reason is a phrase
+    for the caller's sentence ("beam elevations must be ...").
+    """
+    el = np.asarray(elevations_deg, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(el)) or np.any(np.abs(el) >= MAX_ABS_ELEVATION_DEG):
+        return "beam elevations must be finite angles between -90 and 90 degrees"
+    if np.unique(np.round(el, 4)).size < el.size:
+        return "beam elevations must be distinct (one per beam)"
+    if el.size > 1:
+        s = np.sort(el)
+        gaps = np.diff(s)
+        k = int(np.argmin(gaps))
+        if gaps[k] < min_separation_deg:
+            return (f"beams at {s[k]:+.4f} and {s[k + 1]:+.4f} degrees are {gaps[k]:.4f} "
+                    f"degrees apart, and a real sensor's beams are at least "
+                    f"{min_separation_deg:g} degrees apart")
+    return None
+
+
+def check_elevations(elevations_deg: npt.ArrayLike, what: str) -> None:
+    """InvalidParameter ``"{what}: {reason}"`` when :func:`elevations_problem` finds one
+    (``what``: e.g. "the Ouster metadata is not a real calibration"), at the minimum gap
+    :data:`MIN_BEAM_SEPARATION_DEG`. For a sensor's own calibration document, read from a
+    user: the one check of beam elevations both families share."""
+    why = elevations_problem(elevations_deg)
+    if why is not None:
+        raise InvalidParameter(f"{what}: {why}")
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ import numpy.typing as npt
 from app.errors import InvalidParameter
 from app.scan import Grid, Scan
 from app.sensors.documents import check_nesting, parse_guard
-from app.sensors.layout import BeamLayout
+from app.sensors.layout import BeamLayout, check_elevations
 
 #: Columns per frame an Ouster lidar mode can have.
 OUSTER_COLUMNS = (512, 1024, 2048, 4096)
@@ -99,10 +99,18 @@ def channels(info: Any) -> list[str]:
 
 def layout_from_info(info: Any) -> BeamLayout:
     """The :class:`BeamLayout` of a parsed ``SensorInfo``; InvalidParameter when the values
-    are not a real sensor's (ouster-sdk accepts e.g. all-zero beam angles)."""
+    are not a real sensor's. ouster-sdk accepts e.g. all-zero beam angles, beams at or beyond
+    ±90° or 0.001° apart, pixel shifts of 1e9 columns, and a ``lidar_mode`` whose columns
+    differ from the data format's ``columns_per_frame``: each is refused in one sentence.
+    """
     fmt = info.format
     beams = int(fmt.pixels_per_column)
     cols = int(fmt.columns_per_frame)
+    # ouster-sdk takes columns_per_frame from the data format and the mode from lidar_mode
+    # (legacy top level or config_params) without comparing them; it fills a missing
+    # columns_per_frame from the mode, and an unknown mode is None: nothing to compare then.
+    mode = info.config.lidar_mode
+    mode_cols = int(mode.columns) if mode is not None else None
     alt = np.asarray(info.beam_altitude_angles, dtype=np.float64)
     azi = np.asarray(info.beam_azimuth_angles, dtype=np.float64)
     shift = [int(s) for s in np.asarray(fmt.pixel_shift_by_row)]
@@ -112,15 +120,25 @@ def layout_from_info(info: Any) -> BeamLayout:
     if cols not in OUSTER_COLUMNS:
         raise InvalidParameter(f"the Ouster metadata has {cols} columns per frame; a lidar "
                                f"mode has one of {list(OUSTER_COLUMNS)}")
+    if mode_cols is not None and mode_cols != cols:
+        raise InvalidParameter(f"the Ouster metadata's lidar_mode {mode} has {mode_cols} "
+                               f"columns per frame but its data format gives {cols}")
     if alt.shape != (beams,) or azi.shape != (beams,):
         raise InvalidParameter(f"the Ouster metadata has {alt.size} beam altitude and "
                                f"{azi.size} azimuth angles for {beams} beams")
     if not (np.all(np.isfinite(alt)) and np.all(np.diff(alt) < 0)):
         raise InvalidParameter("the Ouster metadata's beam altitude angles are not a real "
                                "calibration (they must decrease strictly from the top beam)")
+    check_elevations(alt, "the Ouster metadata is not a real calibration")
     if len(shift) != beams:
         raise InvalidParameter("the Ouster metadata's pixel_shift_by_row does not have one "
                                "entry per beam")
+    # A row's shift staggers it by less than a frame (real: at most 64 of 1024 columns, 31 of
+    # 512); a shift of a whole frame or more is no stagger (±W is the same as 0).
+    worst = max(shift, key=abs)
+    if abs(worst) >= cols:
+        raise InvalidParameter(f"the Ouster metadata's pixel_shift_by_row has {worst}; a row's "
+                               f"shift must be within ±{cols - 1} for {cols} columns per frame")
     chans = channels(info)
     channel = "SIGNAL" if "SIGNAL" in chans else "REFLECTIVITY"
     if channel not in chans:

@@ -4,12 +4,15 @@ The calibration file is the one ``velodyne_pointcloud`` reads (``params/*.yaml``
 a list of per-laser mappings with ``laser_id``, ``vert_correction`` (elevation, radians) and
 ``rot_correction`` (azimuth offset, radians), and ``num_lasers``. It is YAML, read with
 PyYAML's safe loader (no tags, no objects), then checked as the driver would need it: one
-entry per laser id 0..n-1, n one of the beam counts Velodyne builds, finite angles.
+entry per laser id 0..n-1, n one of the beam counts Velodyne builds, ``num_lasers`` an integer,
+and every angle the layout reads a real number (YAML int or float: not a bool, which Python
+would take as 0 or 1 rad, nor a string), finite, the elevation inside ±90° and the beams as far
+apart as a real sensor's (:func:`app.sensors.layout.check_elevations`).
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 import numpy.typing as npt
@@ -17,12 +20,32 @@ import yaml
 
 from app.errors import InvalidParameter
 from app.sensors.documents import check_nesting, parse_guard
-from app.sensors.layout import BeamLayout
+from app.sensors.layout import BeamLayout, check_elevations
 
 #: Laser counts of Velodyne sensors (VLP-16 / Puck, HDL-32E / VLP-32C, HDL-64E, VLS-128).
 VELODYNE_LASERS = (16, 32, 64, 128)
 #: Largest calibration text accepted (the VLS-128 file is 30 kB).
 MAX_YAML_BYTES = 1 << 20
+
+
+def _is_number(value: object) -> TypeGuard[int | float]:
+    """True for a YAML int or float. A bool is an int to Python (``true`` would be a 1 rad
+    correction) and a string one ``float`` reads ("0.1") is no number the driver reads: both
+    are refused."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _correction(entry: dict[str, Any], key: str, lid: int, default: float | None) -> float:
+    """Laser ``lid``'s ``key`` (radians) as a float; InvalidParameter when missing (and no
+    ``default``) or not a number."""
+    if key not in entry and default is not None:
+        return default
+    value = entry.get(key)
+    if _is_number(value):
+        return float(value)
+    shown = "missing" if key not in entry else repr(value)
+    raise InvalidParameter(f"laser {lid} of the Velodyne calibration has {key} {shown}; it "
+                           "must be a number (radians)")
 
 
 def _model_name(n: int, elevations_deg: npt.NDArray[np.float64]) -> str:
@@ -44,7 +67,9 @@ def layout_from_calibration(text: str | bytes, *, source: str = "") -> BeamLayou
     Returns the layout with elevations in row order (top beam first) and the matching azimuth
     offsets, both degrees. Raises InvalidParameter (one sentence) for anything the driver could
     not use: not YAML, no ``lasers`` list, missing or duplicate laser ids, a laser count no
-    Velodyne has, ``num_lasers`` disagreeing with the list, non-finite angles.
+    Velodyne has, ``num_lasers`` not an integer or disagreeing with the list, corrections that
+    are not numbers (bools and strings included) or not finite, elevations outside ±90°,
+    azimuth offsets beyond half a turn, beams closer than any real sensor's.
     """
     if isinstance(text, bytes):
         if len(text) > MAX_YAML_BYTES:
@@ -72,6 +97,11 @@ def layout_from_calibration(text: str | bytes, *, source: str = "") -> BeamLayou
         raise InvalidParameter(f"the Velodyne calibration lists {n} lasers; Velodyne sensors "
                                f"have {', '.join(map(str, VELODYNE_LASERS))}")
     declared = doc.get("num_lasers", n)
+    # A string '32' is not the count (and 32 != '32' would read "says num_lasers 32 but lists
+    # 32 lasers"); a bool or a float is no count either.
+    if not isinstance(declared, int) or isinstance(declared, bool):
+        raise InvalidParameter(f"the Velodyne calibration's num_lasers must be an integer, got "
+                               f"{declared!r}")
     if declared != n:
         raise InvalidParameter(f"the Velodyne calibration says num_lasers {declared} but lists "
                                f"{n} lasers")
@@ -87,18 +117,23 @@ def layout_from_calibration(text: str | bytes, *, source: str = "") -> BeamLayou
                                    f"0..{n - 1}")
         if np.isfinite(vert[lid]):
             raise InvalidParameter(f"the Velodyne calibration lists laser_id {lid} twice")
-        try:
-            vert[lid] = float(entry["vert_correction"])
-            rot[lid] = float(entry.get("rot_correction", 0.0))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InvalidParameter(f"laser {lid} of the Velodyne calibration has no numeric "
-                                   "vert_correction / rot_correction") from exc
+        vert[lid] = _correction(entry, "vert_correction", lid, None)
+        # The driver takes a missing rot_correction as 0 (no azimuth offset).
+        rot[lid] = _correction(entry, "rot_correction", lid, 0.0)
     if not (np.all(np.isfinite(vert)) and np.all(np.isfinite(rot))):
         raise InvalidParameter("the Velodyne calibration's corrections must be finite numbers")
+    # Said in radians first: a table in degrees (a VeloView db.xml copied over) is the likely
+    # cause; check_elevations below says the same limit (±90°) in degrees.
     if np.any(np.abs(vert) >= np.pi / 2):
         raise InvalidParameter("the Velodyne calibration's vert_correction values must be "
                                "elevations in radians (|value| < pi/2)")
+    # An azimuth offset is at most half a turn either way (real tables: at most 10°); beyond
+    # it the same offset is the other way round.
+    if np.any(np.abs(rot) >= np.pi):
+        raise InvalidParameter("the Velodyne calibration's rot_correction values must be "
+                               "azimuth offsets in radians (|value| < pi)")
     el = np.degrees(vert)
+    check_elevations(el, "the Velodyne calibration is not a real one")
     order = np.argsort(-el, kind="stable")  # row 0 = top beam
     try:
         return BeamLayout(

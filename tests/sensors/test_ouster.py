@@ -1,0 +1,140 @@
+"""Ouster metadata whose numbers are no real sensor's is refused in one sentence.
+
+ouster-sdk parses these and accepted them (an audit registered each with 201): pixel shifts of
+1e9 or -5000 columns, a ``lidar_mode`` of 2048 columns over a 1024-column data format, beams
+0.001° apart. The shared recordings' metadata, the OSF's and the
+bag's keep registering the same layouts.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.cli import main
+from app.errors import InvalidParameter
+from app.main import create_app
+from app.sensors.layout import MIN_BEAM_SEPARATION_DEG
+from app.sensors.ouster import layout_from_metadata
+from tests.api.helpers import TOKEN, make_settings
+from tests.conftest import DATA_DIR, REPO, require
+
+RECORDINGS = DATA_DIR / "ouster-sdk" / "recordings"
+#: Legacy metadata (top-level ``lidar_mode`` and ``data_format``), 128 beams, 1024 columns.
+OS1_128 = RECORDINGS / "OS-1-128_v2.3.0_1024x10.json"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def _meta() -> dict[str, Any]:
+    require(OS1_128)
+    doc: dict[str, Any] = json.loads(OS1_128.read_text())
+    return doc
+
+
+def _one_sentence(doc: dict[str, Any]) -> str:
+    with pytest.raises(InvalidParameter) as info:
+        layout_from_metadata(json.dumps(doc))
+    msg = str(info.value)
+    assert "\n" not in msg and 10 < len(msg) < 300, msg
+    return msg
+
+
+@pytest.mark.parametrize("shift", [10**9, -5000, 1024, -1024, 4096])
+def test_pixel_shifts_must_be_within_a_frame(shift: int) -> None:
+    doc = _meta()
+    doc["data_format"]["pixel_shift_by_row"][3] = shift
+    msg = _one_sentence(doc)
+    assert "pixel_shift_by_row" in msg and "1024" in msg
+
+
+def test_pixel_shifts_within_a_frame_pass() -> None:
+    doc = _meta()
+    doc["data_format"]["pixel_shift_by_row"][3] = -1023
+    assert layout_from_metadata(doc).pixel_shift_by_row[3] == -1023
+
+
+@pytest.mark.parametrize("mode", ["2048x10", "512x20", "4096x5"])
+def test_lidar_mode_must_agree_with_the_columns(mode: str) -> None:
+    doc = _meta()
+    doc["lidar_mode"] = mode
+    msg = _one_sentence(doc)
+    assert mode in msg and "1024" in msg
+
+
+def test_lidar_mode_alone_gives_the_columns() -> None:
+    """Without columns_per_frame ouster-sdk takes the mode's: nothing to disagree with."""
+    doc = _meta()
+    doc["lidar_mode"] = "2048x10"
+    del doc["data_format"]["columns_per_frame"]
+    lay = layout_from_metadata(doc)
+    assert (lay.columns, lay.lidar_mode) == (2048, "2048x10")
+
+
+def test_lidar_mode_the_sdk_does_not_know_is_not_compared() -> None:
+    doc = _meta()
+    doc["lidar_mode"] = "not-a-mode"
+    assert layout_from_metadata(doc).columns == 1024
+
+
+@pytest.mark.parametrize("top", [90.0, 90.5, 1e300])
+def test_elevations_must_be_inside_plus_minus_90(top: float) -> None:
+    doc = _meta()
+    doc["beam_altitude_angles"][0] = top  # still decreasing from the top beam
+    assert "between -90 and 90" in _one_sentence(doc)
+
+
+def test_beams_closer_than_any_real_sensor_are_refused() -> None:
+    doc = _meta()
+    alt = doc["beam_altitude_angles"]
+    alt[1] = alt[0] - 0.001  # still strictly decreasing, distinct to 4 decimals
+    msg = _one_sentence(doc)
+    assert "apart" in msg and f"{MIN_BEAM_SEPARATION_DEG:g}" in msg
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in RECORDINGS.glob("*.json")) or ["none"])
+def test_real_metadata_registers_as_before(name: str) -> None:
+    """Every shared metadata passes; its closest beams are far above the minimum (OS2-128:
+    0.14°, the closest of them)."""
+    require(RECORDINGS / name)
+    lay = layout_from_metadata((RECORDINGS / name).read_text())
+    el = lay.row_elevations()
+    assert float(np.min(-np.diff(el))) >= 10 * MIN_BEAM_SEPARATION_DEG
+    assert lay.columns is not None
+    assert max(abs(s) for s in lay.pixel_shift_by_row) < lay.columns
+
+
+def test_http_refuses_a_mode_disagreeing_with_the_columns(tmp_path: Path) -> None:
+    store = Path(shutil.copytree(REPO / "model_store", tmp_path / "store"))
+    doc = _meta()
+    bad = copy.deepcopy(doc)
+    bad["lidar_mode"] = "2048x10"
+    body = {"name": "os1-128-bad", "from": "ouster-os1-64", "ouster_metadata": bad}
+    with TestClient(create_app(make_settings(store))) as client:
+        resp = client.post("/profiles", json=body, headers=AUTH)
+        assert resp.status_code == 422, resp.text
+        assert set(resp.json()) == {"error"} and "2048x10" in resp.json()["error"]
+        assert client.get("/profiles/os1-128-bad").status_code == 404
+        body["ouster_metadata"] = doc
+        assert client.post("/profiles", json=body, headers=AUTH).status_code == 201
+
+
+def test_cli_refuses_a_pixel_shift_beyond_the_frame(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    store = Path(shutil.copytree(REPO / "model_store", tmp_path / "store"))
+    doc = _meta()
+    doc["data_format"]["pixel_shift_by_row"][0] = 10**9
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    code = main(["profiles", "create", "shifted", "--from", "ouster-os1-64",
+                 "--ouster-metadata", str(bad), "--store", str(store)])
+    _, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1 and "pixel_shift_by_row" in lines[0], err
