@@ -22,6 +22,7 @@ from app.formats._common import (
     DEFAULT_FIELDS,
     IGNORED_FIELD,
     REQUIRED_FIELDS,
+    check_no_trailing_data,
     check_point_count,
     describe_exception,
     native,
@@ -141,6 +142,10 @@ def decode(
             f"the NPY header claims shape {shape} of {dtype} ({claimed} bytes) but only "
             f"{available} bytes of data follow; the file is truncated or its header is wrong"
         )
+    # numpy.save writes nothing after the data: more bytes mean a header that claims fewer
+    # points than the body holds, and np.load would drop the rest of the scan silently.
+    check_no_trailing_data(body[fp.tell() + claimed :], "NPY file",
+                           f"shape {shape} array of {dtype}")
     check_point_count(n, max_points, "the NPY array")
 
     fp.seek(0)

@@ -64,9 +64,17 @@ def _split_header(body: memoryview) -> tuple[PlyData, int]:
         # plyfile's header parser (PlyData.read minus the data): it knows every PLY type name
         # and rejects unknown ones. Fed only the header bytes, it cannot wander into the data.
         ply = PlyData._parse_header(io.BytesIO(head[:data_start]))
+    except UnicodeDecodeError as exc:
+        # The codec's own text ("'ascii' codec can't decode byte 0xc3 in position 0") counts
+        # from the start of a line the client cannot see: name the file offset instead.
+        offset = next((i for i, b in enumerate(head[:data_start]) if b >= 0x80), 0)
+        raise BadInput(
+            f"the PLY header holds a non-ASCII byte (0x{head[offset]:02x} at offset {offset}); "
+            "PLY headers are ASCII text: remove it (usually from a comment or obj_info line)"
+        ) from exc
     except (PlyParseError, ValueError) as exc:
         # PlyHeaderParseError for a malformed line or unknown type; ValueError for two
-        # elements or properties of one name and (UnicodeDecodeError) a non-ASCII header.
+        # elements or properties of one name.
         raise BadInput(
             f"the PLY header is invalid ({describe_exception(exc)}); send {_EXPECTED}"
         ) from exc

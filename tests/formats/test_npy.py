@@ -162,6 +162,24 @@ def test_truncated_data() -> None:
         decode_scan(body, NPY)
 
 
+@pytest.mark.parametrize("structured", [False, True])
+def test_a_header_claiming_fewer_points_than_the_body_holds_is_refused(structured: bool) -> None:
+    # A scan of 10 points whose header says 9: np.load would drop the last point silently.
+    if structured:
+        rows = np.zeros(10, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+    else:
+        rows = np.zeros((10, 4), np.float32)
+    full = save(rows)
+    header = save(rows[:9])[: -rows[:9].nbytes]
+    body = header + full[len(full) - rows.nbytes :]
+    with pytest.raises(BadInput, match=r"16 bytes after the shape \(9,.*header's point count"):
+        decode_scan(body, NPY)
+    # Garbage after a complete file is refused the same way; the file itself decodes.
+    with pytest.raises(BadInput, match="1600 bytes after"):
+        decode_scan(full + b"\x01" * 1600, NPY)
+    assert len(decode_scan(full, NPY)) == 10
+
+
 def test_lying_gigantic_header_is_refused_before_allocation() -> None:
     body = raw_npy({"shape": (10**12, 4), "fortran_order": False, "descr": "<f4"}, b"\0" * 64)
     start = time.perf_counter()

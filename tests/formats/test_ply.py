@@ -341,6 +341,15 @@ def test_non_ascii_data() -> None:
         decode_scan(body, PLY)
 
 
+def test_a_non_ascii_header_names_the_byte_and_its_offset() -> None:
+    body = header("ascii", ("vertex", 1, FLOAT_XYZI)) + b"1 2 3 4\n"
+    at = body.index(b"element")
+    body = body[:at] + "comment café\n".encode() + body[at:]
+    with pytest.raises(BadInput, match=rf"non-ASCII byte \(0xc3 at offset {at + 11}\); PLY "
+                                       "headers are ASCII"):
+        decode_scan(body, PLY)
+
+
 def test_max_points_from_header() -> None:
     body = header("binary_little_endian", ("vertex", 5, FLOAT_XYZI)) + xyzi_rows(5).tobytes()
     assert len(decode_scan(body, PLY, max_points=5)) == 5
