@@ -12,12 +12,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import gc
-import json
 import logging
-import sys
-import time
 from collections.abc import AsyncIterator
-from typing import Any
 
 from fastapi import Depends, FastAPI
 from starlette.concurrency import run_in_threadpool
@@ -32,6 +28,7 @@ from app.api.pipeline import Pipeline, ProcessPipeline, ThreadPipeline, default_
 from app.api.query import refuse_unexpected_query
 from app.api.routes import reports, router, viewer
 from app.config import Settings
+from app.logs import configure_logging
 from app.service import LidarSegService
 
 log = logging.getLogger("lidarseg.main")
@@ -169,39 +166,6 @@ def create_app(
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(ObservabilityMiddleware)
     return app
-
-
-class JsonLogFormatter(logging.Formatter):
-    """One JSON object per line; records logged with ``extra={"fields": {...}}`` merge them."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        doc: dict[str, Any] = {
-            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
-            + f".{int(record.msecs):03d}Z",
-            "level": record.levelname.lower(),
-            "logger": record.name,
-        }
-        fields = getattr(record, "fields", None)
-        if isinstance(fields, dict):
-            doc.update(fields)
-        else:
-            doc["msg"] = record.getMessage()
-        if record.exc_info:
-            doc["exc"] = self.formatException(record.exc_info)
-        return json.dumps(doc, separators=(",", ":"), default=str)
-
-
-def configure_logging(level: str) -> None:
-    """JSON lines on stderr for the ``lidarseg`` loggers (once per process)."""
-    logger = logging.getLogger("lidarseg")
-    if any(getattr(h, "_lidarseg", False) for h in logger.handlers):
-        return
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonLogFormatter())
-    handler._lidarseg = True  # type: ignore[attr-defined]
-    logger.addHandler(handler)
-    logger.setLevel(level.upper())
-    logger.propagate = False
 
 
 def tune_allocator() -> None:

@@ -134,9 +134,13 @@ def run_profile_job(job: ProfileJob) -> tuple[dict[str, bytes], dict[str, Any]]:
     return fit_profile(job.plan, [(s[0], s[1], s[2], s[3]) for s in sets])
 
 
-def _child(conn: Connection, run: Callable[[Job], Any], job: Job) -> None:
+def _child(conn: Connection, run: Callable[[Job], Any], job: Job, log_level: str) -> None:
     """The fit's process: ``run(job)``, send ("ok", result) / ("error", domain error) /
     ("crash", one line) back."""
+    from app.logs import configure_logging
+
+    # The server's JSON log lines, here too (a crash's traceback, numpy's warnings).
+    configure_logging(log_level)
     result: tuple[str, Any]
     try:
         result = ("ok", run(job))
@@ -180,7 +184,8 @@ async def _off_loop(settings: Settings, run: Callable[[Job], Result], job: Job) 
         return await to_thread.run_sync(run, job)
     ctx = forkserver_context()
     receive, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(send, run, job), name="lidarseg-refit",
+    proc = ctx.Process(target=_child, args=(send, run, job, settings.log_level),
+                       name="lidarseg-refit",
                        daemon=True)
     await to_thread.run_sync(proc.start)
     send.close()

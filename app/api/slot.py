@@ -133,7 +133,8 @@ def slot_main(conn: Connection, settings: Settings, index: int) -> None:
     # admission decisions (answers in microseconds) still get their share first.
     with contextlib.suppress(OSError):
         os.nice(SLOT_NICE)
-    from app.main import configure_logging, tune_allocator
+    from app.logs import configure_logging
+    from app.main import tune_allocator
 
     tune_allocator()
     configure_logging(settings.log_level)

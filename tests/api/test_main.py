@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import gc
-import json
-import logging
 import time
 import weakref
 from collections.abc import Iterator
@@ -14,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 import app.main as main_module
-from app.main import JsonLogFormatter, app_factory, create_app, freeze_heap, refreeze_heap
+from app.main import app_factory, create_app, freeze_heap, refreeze_heap
 from app.service import LidarSegService
 from app.store import ModelStore
 from tests.api.helpers import OUSTER, TOKEN, VELODYNE, kitti_bytes, make_settings
@@ -132,15 +130,3 @@ def test_app_factory_reads_the_environment(store_dir: Path, monkeypatch: pytest.
     assert app.state.settings.max_body_bytes == 12345
     with TestClient(app) as c:
         assert c.get("/readyz").status_code == 200
-
-
-def test_json_log_formatter() -> None:
-    fmt = JsonLogFormatter()
-    rec = logging.LogRecord("lidarseg.access", logging.INFO, __file__, 1, "ignored", None, None)
-    rec.fields = {"route": "/segment", "status": 200}
-    line = json.loads(fmt.format(rec))
-    assert line["route"] == "/segment" and line["status"] == 200 and line["level"] == "info"
-    assert "msg" not in line
-    rec = logging.LogRecord("lidarseg.main", logging.ERROR, __file__, 1, "failed %s", ("x",), None)
-    line = json.loads(fmt.format(rec))
-    assert line["msg"] == "failed x" and line["logger"] == "lidarseg.main"

@@ -5,6 +5,7 @@ environment honoured by a real server.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import select
@@ -20,6 +21,7 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import SecretStr
 
+import app
 import app.api.deps as deps
 from app.main import create_app
 from app.service import LidarSegService
@@ -331,6 +333,35 @@ def test_bodies_and_tokens_are_never_logged_by_the_real_server(
     log = server.log.read_text(errors="replace")
     assert log.count('"event":"request"') >= len(statuses)  # debug level, every request logged
     _assert_no_canary(log)
+
+
+def _pcd_with_viewpoint(sim: SimulatedScan, viewpoint: str) -> bytes:
+    """A binary PCD of ``sim``'s points with the given VIEWPOINT line."""
+    rows = np.column_stack([sim.scan.xyz, sim.scan.intensity]).astype("<f4")
+    head = ("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
+            f"COUNT 1 1 1 1\nWIDTH {len(rows)}\nHEIGHT 1\nVIEWPOINT {viewpoint}\n"
+            f"POINTS {len(rows)}\nDATA binary\n")
+    return head.encode() + rows.tobytes()
+
+
+def test_warnings_of_hostile_input_are_json_log_lines_without_paths(
+    watched: tuple[Server, Path], sim: SimulatedScan
+) -> None:
+    """A translation of 1e300 m overflows the cast to float32 (numpy warns); Python's default
+    hook would print the installation's path and source line to stderr, outside the JSON."""
+    server, _ = watched
+    body = _pcd_with_viewpoint(sim, "1e300 0 0 1 0 0 0")
+    resp = httpx.post(f"{server.url}/segment", content=body, timeout=30,
+                      headers={"Content-Type": "application/x-pcd"})
+    assert resp.status_code < 500, resp.text
+    time.sleep(0.3)
+    log = server.log.read_text(errors="replace")
+    warned = [json.loads(line) for line in log.splitlines() if "RuntimeWarning" in line]
+    assert warned, log[-2000:]
+    assert all(w["logger"] == "lidarseg.warnings" for w in warned), warned
+    assert any("app.formats.pcd:" in w["msg"] for w in warned), warned
+    for needle in ("pcd.py", str(Path(app.__file__).parent), "site-packages"):
+        assert needle not in log, f"{needle!r} was logged"
 
 
 # ------------------------------------------------------------------ upload temp files
