@@ -7,8 +7,8 @@ import random
 
 import pytest
 
-from app.api.admission import HARD_WAIT_FACTOR, Admission
-from app.errors import Overloaded
+from app.api.admission import HARD_WAIT_FACTOR, Admission, parse_deadline_ms
+from app.errors import InvalidParameter, Overloaded
 
 
 def test_an_expected_wait_over_the_bound_is_refused_at_once() -> None:
@@ -89,3 +89,14 @@ def test_retry_after_of_capacity_refusals_is_spread() -> None:
                     rng=random.Random(0))
     assert {adm.retry_after_s(0.2) for _ in range(200)} == {1, 2, 3}
     assert {adm.retry_after_s(2.5) for _ in range(400)} == set(range(3, 8))
+
+
+@pytest.mark.parametrize(("header", "shown"), [
+    ("0", "'0'"), ("3600001", "'3600001'"), ("1.5", "'1.5'"), ("²", r"'\xb2'"),
+    # Header bytes arrive decoded as latin-1: UTF-8 "é" is shown as its two bytes, escaped.
+    ("Ã©", r"'\xc3\xa9'"),
+])
+def test_a_bad_deadline_header_is_echoed_in_ascii(header: str, shown: str) -> None:
+    with pytest.raises(InvalidParameter) as exc:
+        parse_deadline_ms(header)
+    assert str(exc.value).endswith(f"got {shown}") and str(exc.value).isascii()

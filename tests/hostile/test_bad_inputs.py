@@ -585,7 +585,12 @@ def test_hand_made_hostile_multipart(module_client: TestClient, module_store: Pa
                + b"\0" * 16 + b"\r\n--b0und--\r\n")
     refused(module_client, module_store, digest, raw(no_name), 400, contains="name")
     unterminated = b"--b0und\r\nContent-Disposition: form-data; name=\"scan\"; filename=\"a\"\r\n"
-    refused(module_client, module_store, digest, raw(unterminated), 422)
+    refused(module_client, module_store, digest, raw(unterminated), 400,
+            contains="closing boundary")
+    cut = (b"--b0und\r\nContent-Disposition: form-data; name=\"scan\"; filename=\"a.bin\"\r\n\r\n"
+           + b"\0" * 16 + b"\r\n--b0und\r\nContent-Disposition: form-data; name=\"labels\"; "
+           + b"filename=\"a.label\"\r\n\r\n" + b"\0" * 4)  # cut short inside the labels
+    refused(module_client, module_store, digest, raw(cut), 400, contains="cut short")
     refused(module_client, module_store, digest, raw(b"\xff" * 1000), 400, contains="multipart")
     refused(module_client, module_store, digest, raw(b"--x--", boundary=""), 400,
             contains="multipart")

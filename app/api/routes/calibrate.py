@@ -66,6 +66,12 @@ class _LimitedMultiPartParser(MultiPartParser):
         super().__init__(*args, **kwargs)
         self._part_limit = part_limit
         self._part_bytes = 0
+        #: The closing boundary was parsed (python-multipart's finalize does not check it).
+        self.ended = False
+
+    def on_end(self) -> None:
+        self.ended = True
+        super().on_end()
 
     def on_part_begin(self) -> None:
         self._part_bytes = 0
@@ -97,7 +103,7 @@ async def read_form(request: Request, part_limit: int) -> FormData:
         part_limit=part_limit,
     )
     try:
-        return await parser.parse()
+        form = await parser.parse()
     except MultiPartException as exc:
         raise BadInput(f"the multipart body is malformed: {as_clause(exc.message)}") from exc
     except OSError as exc:
@@ -109,6 +115,15 @@ async def read_form(request: Request, part_limit: int) -> FormData:
             f"the server could not buffer the upload on its disk ({reason}); nothing was "
             "changed, retry when the server has free space"
         ) from exc
+    if not parser.ended:
+        # A body cut short (a client that stopped sending, a truncated file) would otherwise
+        # look like a form missing its later parts: a 422 about the wrong thing.
+        await form.close()
+        raise BadInput(
+            "the multipart body ends before its closing boundary (--boundary--): the upload "
+            "was cut short; send the whole body"
+        )
+    return form
 
 
 def _display_name(upload: UploadFile) -> str:
