@@ -45,7 +45,7 @@ def parse_deadline_ms(value: str | None) -> float | None:
         shown = text if len(text) <= 20 else text[:17] + "..."
         raise InvalidParameter(
             f"header X-Deadline-Ms must be a whole number of milliseconds from 1 to "
-            f"{MAX_DEADLINE_MS}, got {ascii(shown)}"  # header bytes arrive as latin-1: escaped
+            f"{MAX_DEADLINE_MS}, got {shown!a}"  # header bytes arrive as latin-1: escaped
         )
     return float(int(text))
 

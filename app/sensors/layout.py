@@ -61,9 +61,10 @@ MAX_ABS_ELEVATION_DEG = 90.0
 #: Least elevation gap (degrees) between two beams of a sensor's own calibration document.
 #: The closest beams of the real tables in ``../shared/data``: Velodyne VLS-128 0.11°, Ouster
 #: OS2-128 0.14°, OS1-128 0.28°, HDL-64E (64e_utexas) 0.34°, OS0-128 0.43° (and 0.21° in the
-#: ROS driver's HDL-64E S3 table, 64e_s3-xiesc.yaml, which is not there). A tenth of the smallest: closer than this no
-#: real sensor puts two beams, and routing could not tell such rows apart (a row matches
-#: within 0.6°, a cloud's return is "at" a beam within a quarter of the gap).
+#: ROS driver's HDL-64E S3 table, 64e_s3-xiesc.yaml, which is not there). A tenth of the
+#: smallest: closer than this no real sensor puts two beams, and routing could not tell such
+#: rows apart (a row matches within 0.6°, a cloud's return is "at" a beam within a quarter of
+#: the gap).
 MIN_BEAM_SEPARATION_DEG = 0.01
 
 
