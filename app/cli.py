@@ -23,10 +23,11 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -49,11 +50,89 @@ def _store(arg: str | None) -> Path:
 
 
 def _service(store: str | None) -> Any:
+    """The service over an existing model store (InvalidParameter, exit 2, when there is
+    none: an empty listing or "no profile is loaded" would hide a mistyped path)."""
     from app.service import LidarSegService
 
-    svc = LidarSegService(Settings(store=_store(store)))
+    root = _store(store)
+    if not root.is_dir():
+        raise InvalidParameter(f"no model store at {root}: give --store DIR (a folder of "
+                               "profiles) or set LIDARSEG_STORE")
+    svc = LidarSegService(Settings(store=root))
     svc.start()
     return svc
+
+
+# ------------------------------------------------------------------ option checks
+def finite_float(minimum: float = 0.0, *, inclusive: bool = True) -> Callable[[str], float]:
+    """An argparse ``type``: a finite float >= ``minimum`` (> it unless ``inclusive``).
+
+    NaN, infinities and values out of range are usage errors (exit 2 at parsing, one
+    sentence): ``float`` alone lets ``nan`` through, and every comparison with NaN is false,
+    so e.g. ``--min-range nan`` silently scored no point and printed ``"miou": NaN``.
+    """
+    bound = f"{'at least' if inclusive else 'greater than'} {minimum:g}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and (value >= minimum if inclusive else value > minimum)):
+            raise argparse.ArgumentTypeError(f"must be a finite number {bound}, got {text!r}")
+        return value
+
+    return parse
+
+
+def server_url(text: str) -> str:
+    """An argparse ``type`` for ``--url``: ``http(s)://HOST[:PORT]`` (a path prefix allowed,
+    e.g. behind a proxy). Anything else is a usage error, not an unreachable server: httpx
+    would take ``notaurl`` as a relative URL and fail to connect."""
+    try:
+        parts = urlsplit(text)
+        port = parts.port  # ValueError for a port that is not 0-65535
+    except ValueError:
+        parts, port = None, None
+    if (parts is None or parts.scheme not in ("http", "https") or not parts.hostname
+            or parts.query or parts.fragment or port == 0):
+        raise argparse.ArgumentTypeError(
+            f"must be http://HOST[:PORT] or https://HOST[:PORT], e.g. http://127.0.0.1:8000, "
+            f"got {text!r}")
+    return text
+
+
+def output_folder(path: Path, what: str, hint: str = "") -> Path:
+    """``path`` checked as a folder the command can write into, before any work is done
+    (a command that fails after a fit has already published a version for good).
+
+    It may not exist yet (it is made when written, with its parents): the missing folders are
+    made to check that they can be, then removed again, so a failing command leaves nothing
+    behind (``os.access`` alone says yes to root under /proc). InvalidParameter (exit 2)
+    naming ``what`` (e.g. ``--report``) otherwise; ``hint``: what to do instead.
+    """
+    made: list[Path] = []  # innermost first
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        made.append(p)
+        p = p.parent
+    try:
+        for d in reversed(made):
+            d.mkdir()
+        if not path.is_dir():
+            raise InvalidParameter(f"{what} {path} exists and is not a folder{hint}")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise InvalidParameter(f"{what} {path} is not writable{hint}")
+    except OSError as exc:
+        raise InvalidParameter(f"{what} {path} cannot be made a folder "
+                               f"({exc.strerror or exc}){hint}") from exc
+    finally:
+        for d in made:
+            try:
+                d.rmdir()
+            except OSError:
+                break  # not made by us after all (or no longer empty): left as it is
+    return path
 
 
 def _scan_files(target: Path) -> list[Path]:
@@ -198,6 +277,9 @@ def cmd_segment(args: argparse.Namespace) -> int:
         raise InvalidParameter("segmenting a folder needs --out DIR for the label files")
     if args.concurrency < 1:
         raise InvalidParameter(f"--concurrency must be at least 1, got {args.concurrency}")
+    if many:
+        assert out is not None
+        output_folder(out, "--out", " (a folder run writes one .label file per scan there)")
     seg = _Segmenter(args)
     try:
         if not many:
@@ -369,11 +451,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sensor", default=None, help="profile name (default: picked from the scan)")
     s.add_argument("--out", help="FILE.label, or a folder when SCAN is a folder")
     s.add_argument("--store", default=None)
-    s.add_argument("--url", help="segment through a running server instead of in-process")
+    s.add_argument("--url", type=server_url,
+                   help="segment through a running server (http://HOST:PORT) instead of "
+                   "in-process")
     s.add_argument("--concurrency", type=int, default=1,
                    help="scans in flight at once for a folder (threads; with --url, parallel "
                    "requests)")
-    s.add_argument("--timeout", type=float, default=60.0,
+    s.add_argument("--timeout", type=finite_float(0.0, inclusive=False), default=60.0,
                    help="seconds to wait for the server's answer per scan (with --url)")
     s.add_argument("--intensity-scale", type=float, default=None)
     s.add_argument("--fields", help="row layout of .bin files, e.g. x,y,z,intensity,ring")

@@ -8,7 +8,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from app.errors import BadInput
+from app.errors import BadInput, InvalidParameter
 
 FloatArray = npt.NDArray[np.float32]
 GridOrder = Literal["column-major", "beam-major"]
@@ -102,6 +102,48 @@ class Scan:
         """The same points with another organisation (no copy of the arrays); ``checked``:
         the point order was found to form ``grid``."""
         return Scan(self.xyz, self.intensity, grid, self.extra, checked and grid is not None)
+
+
+#: The explicit intensity scales the pipeline can apply: it multiplies float32 intensities, so
+#: a factor outside float32's normal range turns every value into 0 or inf (all labels 0).
+_F32 = np.finfo(np.float32)
+
+
+def check_intensity_scale(intensity_scale: float) -> float:
+    """``intensity_scale`` as a float when it is a usable factor (finite, positive and within
+    float32's normal range, about 1.2e-38 to 3.4e38); InvalidParameter otherwise."""
+    s = float(intensity_scale)
+    if not (np.isfinite(s) and float(_F32.tiny) <= s <= float(_F32.max)):
+        raise InvalidParameter(
+            f"intensity_scale must be a positive finite number within float32's range "
+            f"({float(_F32.tiny):.3g} to {float(_F32.max):.3g}), got {intensity_scale}"
+        )
+    return s
+
+
+def check_scale_fits(intensity: FloatArray, intensity_scale: float, limit: float,
+                     sensor: str) -> None:
+    """InvalidParameter when an explicit ``intensity_scale`` puts every positive intensity of
+    the scan above ``limit`` (the largest raw value ``sensor`` reports): every point would be
+    masked as impossible and labelled 0, so the factor, not the scan, is wrong.
+
+    Args:
+        intensity: (N,) float32 in the file's units (NaN: no value).
+        intensity_scale: the client's factor to the sensor's raw units.
+        limit: the sensor's largest raw intensity.
+    """
+    with np.errstate(invalid="ignore"):
+        positive = intensity[(intensity > 0) & (intensity < np.inf)]
+    if positive.size == 0:
+        return
+    smallest = float(positive.min()) * float(intensity_scale)
+    if smallest > limit:
+        raise InvalidParameter(
+            f"intensity_scale={intensity_scale:g} puts every intensity of the scan beyond what "
+            f"{sensor} reports (the smallest becomes {smallest:.3g}, the sensor's largest raw "
+            f"value is {limit:g}): send the factor that turns the values into raw units, or "
+            "leave intensity_scale out to have it detected"
+        )
 
 
 def mask_impossible_intensity(scan: Scan, limit: float,

@@ -41,7 +41,14 @@ from app.pipeline.segmenter import (
 )
 from app.profiles import EgoBox, SensorProfile
 from app.registry import ProfileRegistry
-from app.scan import IntensityEvidence, Scan, intensity_evidence, mask_impossible_intensity
+from app.scan import (
+    IntensityEvidence,
+    Scan,
+    check_intensity_scale,
+    check_scale_fits,
+    intensity_evidence,
+    mask_impossible_intensity,
+)
 from app.sensors.layout import BeamLayout
 from app.store import ModelStore, parse_version
 
@@ -73,10 +80,13 @@ RefitKind = Literal["modes", "fused", "q"]
 @dataclass(frozen=True)
 class RefitBases:
     """The files a refit starts from: the profile's serving version, and for Q(r) its
-    reference sensor's (plain bytes: a refit may run in another process)."""
+    reference sensor's (plain bytes: a refit may run in another process), with their version
+    numbers (the new version's report names what it was fitted from)."""
 
     base: dict[str, bytes]
     reference: dict[str, bytes] | None = None
+    base_version: int | None = None
+    reference_version: int | None = None
 
 
 def checked_scan(
@@ -95,10 +105,11 @@ def checked_scan(
     return masked, decision
 
 
-def _checked_upload(scan: Scan, profile: SensorProfile, what: str) -> Scan:
-    """An uploaded scan, masked as :func:`checked_scan` masks it; refused when it contradicts
-    the profile it is to calibrate: a version fitted from another sensor's scan is published
-    for good (an OS1-64 scan sent as a VLP-32C's gave Q = 65535)."""
+def checked_fit_scan(scan: Scan, profile: SensorProfile, what: str) -> Scan:
+    """A scan a fit of ``profile`` is to use (an upload, or a scan file a streamed fit reads),
+    masked as :func:`checked_scan` masks it; refused (NoMatchingProfile, ``what`` naming the
+    scan) when it contradicts the profile it is to calibrate: a version fitted from another
+    sensor's scan is published for good (an OS1-64 scan sent as a VLP-32C's gave Q = 65535)."""
     try:
         return checked_scan(scan, profile.name, profile)[0]
     except NoMatchingProfile as exc:
@@ -115,8 +126,10 @@ def fit_refit(
     a child process): ``modes`` / ``fused`` from (scan, labels) pairs in ``ontology`` and/or
     scan files ``items`` (streamed, see :meth:`LidarSegService.calibrate_fused`), ``q`` from
     (ouster scan, labels, velodyne scan, labels) sets. Each scan goes through
-    :func:`checked_scan` with its own profile: its impossible intensities masked, refused
-    (NoMatchingProfile, 422) when it contradicts the profile."""
+    :func:`checked_fit_scan` with its own profile: its impossible intensities masked, refused
+    (NoMatchingProfile, 422) when it contradicts the profile; uploads here, before any work,
+    and every scan of ``items`` as the streamed fit reads it (the CLI's files: a bad one
+    stops the fit with exit 2, or is left out with ``skip_bad``)."""
     profile = SensorProfile.model_validate_json(bases.base[PROFILE_FILE])
     if kind == "q":
         if not sets:
@@ -126,17 +139,19 @@ def fit_refit(
             )
         assert bases.reference is not None, "a Q(r) refit needs the reference sensor's files"
         reference = SensorProfile.model_validate_json(bases.reference[PROFILE_FILE])
-        quads = [(_checked_upload(os_scan, reference, f"set {i}, the Ouster scan"), os_labels,
-                  _checked_upload(vel_scan, profile, f"set {i}, the Velodyne scan"), vel_labels)
+        quads = [(checked_fit_scan(os_scan, reference, f"set {i}, the Ouster scan"), os_labels,
+                  checked_fit_scan(vel_scan, profile, f"set {i}, the Velodyne scan"), vel_labels)
                  for i, (os_scan, os_labels, vel_scan, vel_labels) in enumerate(sets, start=1)]
-        return refit_q(bases.base, bases.reference, quads)
+        return refit_q(bases.base, bases.reference, quads,
+                       reference_version=bases.reference_version)
     if not sets and not items:
         raise InvalidParameter("upload at least one pair of 'scan' and 'labels' parts")
-    pairs = [(_checked_upload(scan, profile, f"set {i}, the scan"), labels)
+    pairs = [(checked_fit_scan(scan, profile, f"set {i}, the scan"), labels)
              for i, (scan, labels) in enumerate(sets, start=1)]
     refit = refit_modes if kind == "modes" else refit_fused
     return refit(bases.base, pairs, ontology=ontology, items=items, mapper=mapper, cache=cache,
-                 skip_bad=skip_bad, progress=progress)
+                 skip_bad=skip_bad, progress=progress, check=checked_fit_scan,
+                 base_version=bases.base_version)
 
 
 @dataclass(frozen=True)
@@ -168,8 +183,8 @@ def fit_profile(
     if pairs:
         assert plan.reference is not None, "paired scans need the reference sensor's profile"
         new = derived_profile(plan.name, plan.base, plan.base_files, plan.layout)
-        checked = [(_checked_upload(ref_scan, plan.reference, f"set {i}, the reference scan"),
-                    ref_labels, _checked_upload(new_scan, new, f"set {i}, the new sensor's scan"),
+        checked = [(checked_fit_scan(ref_scan, plan.reference, f"set {i}, the reference scan"),
+                    ref_labels, checked_fit_scan(new_scan, new, f"set {i}, the new sensor's scan"),
                     new_labels)
                    for i, (ref_scan, ref_labels, new_scan, new_labels) in enumerate(pairs, 1)]
     return build_profile_files(plan.name, plan.base, plan.base_version, plan.base_files,
@@ -214,6 +229,9 @@ class LidarSegService:
             raise PayloadTooLarge(
                 f"the scan has {len(scan)} points; the limit is {self.settings.max_points}"
             )
+        if intensity_scale is not None:  # before any limit is derived from it
+            intensity_scale = check_intensity_scale(intensity_scale)
+        original = scan.intensity
         # One pass over the intensity values serves the masks, the routing and the scale
         # detection while no value is impossible (the usual scan).
         raw = intensity_evidence(scan.intensity)
@@ -236,6 +254,9 @@ class LidarSegService:
             routed, decision = checked_scan(scan, sensor, seg.profile,
                                             intensity_scale=intensity_scale, raw=raw)
             scan = routed
+        if intensity_scale is not None:
+            check_scale_fits(original, intensity_scale, seg.profile.max_raw_intensity,
+                             seg.profile.name)
         if decision.grid is not None and scan.grid is None:
             # e.g. an ouster-sdk (beam-major) frame
             scan = scan.with_grid(decision.grid, checked=decision.grid_checked)
@@ -289,15 +310,19 @@ class LidarSegService:
         return data
 
     # ------------------------------------------------------------- calibrating
-    def _base_files(self, name: str) -> dict[str, bytes]:
-        """Files of the version a refit starts from: the serving one (else the active one)."""
+    def _base_version(self, name: str) -> int:
+        """The version a refit starts from: the serving one (else the active one)."""
         if not self.store.has_profile(name):
             raise NotFound(f"unknown sensor profile {quoted(name)}; see GET /profiles for the list")
         st = self.registry.state(name)
         version = st.loaded or st.active
         if version is None:
             raise NotFound(f"profile {name!r} has no active version to refit from")
-        return self.store.verify(name, version)
+        return version
+
+    def _base_files(self, name: str) -> dict[str, bytes]:
+        """Files of the version a refit starts from (:meth:`_base_version`)."""
+        return self.store.verify(name, self._base_version(name))
 
     def _publish(self, name: str, fitted: FittedVersion, activate: bool) -> int:
         if not activate:
@@ -311,16 +336,19 @@ class LidarSegService:
         """The version files a ``kind`` refit of ``sensor`` starts from (the serving version,
         and for Q(r) the reference sensor's too); NotFound / InvalidParameter when there is
         none or the kind does not apply. Quick: call it before accepting uploads' work."""
-        base = self._base_files(sensor)
+        version = self._base_version(sensor)
+        base = self.store.verify(sensor, version)
         if kind != "q":
-            return RefitBases(base)
+            return RefitBases(base, base_version=version)
         profile = SensorProfile.model_validate_json(base[PROFILE_FILE])
         if profile.reference_profile is None:
             raise InvalidParameter(
                 f"profile {sensor!r} is a reference sensor; Q(r) is fitted for sensors that map "
                 "onto it (e.g. velodyne-vlp32c)"
             )
-        return RefitBases(base, self._base_files(profile.reference_profile))
+        ref_version = self._base_version(profile.reference_profile)
+        return RefitBases(base, self.store.verify(profile.reference_profile, ref_version),
+                          base_version=version, reference_version=ref_version)
 
     def publish_refit(
         self, kind: RefitKind, sensor: str, fitted: FittedVersion, *, activate: bool,

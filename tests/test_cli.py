@@ -311,3 +311,80 @@ def test_segment_ego_box_option_masks_the_box_and_refuses_bad_values(
     assert main([*base, "--out", str(boxed), "--ego-box", "1,2,3"]) == 2
     err = capsys.readouterr().err
     assert "ego_box" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("value", ["-1", "0", "nan", "inf"])
+def test_segment_timeout_must_be_a_positive_finite_number(
+    value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before: -1 was an internal error (httpx's ValueError), 0 an exit 1 for every scan."""
+    with pytest.raises(SystemExit) as exc:
+        main(["segment", "s.bin", "--url", "http://127.0.0.1:18777", f"--timeout={value}"])
+    assert exc.value.code == 2
+    assert ("argument --timeout: must be a finite number greater than 0, got "
+            f"'{value}'") in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("url", ["notaurl", "127.0.0.1:8000", "ftp://host", "http://",
+                                 "http://host:99999", "http://host:8000?x=1"])
+def test_segment_url_that_is_not_http_host_port_is_a_usage_error(
+    url: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before: exit 1 "cannot reach the server" (httpx took it for a relative URL)."""
+    with pytest.raises(SystemExit) as exc:
+        main(["segment", "s.bin", f"--url={url}"])
+    assert exc.value.code == 2
+    assert "argument --url: must be http://HOST[:PORT] or https://HOST[:PORT]" in (
+        capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("url", ["http://127.0.0.1:8000", "https://lidar.example.org",
+                                 "http://[::1]:8000/lidarseg"])
+def test_segment_url_accepts_http_host_port(url: str) -> None:
+    assert cli.server_url(url) == url
+
+
+def test_segment_folder_with_out_an_existing_file_is_exit_2_before_any_work(
+    store: Path, scan_files: tuple[Path, Path], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    scan, _ = scan_files
+    folder = tmp_path / "in"
+    folder.mkdir()
+    (folder / "s0.bin").write_bytes(scan.read_bytes())
+    out = tmp_path / "labels.txt"
+    out.write_text("not a folder")
+
+    def no_work(*args: object) -> None:
+        raise AssertionError("the store was loaded before --out was checked")
+
+    monkeypatch.setattr(cli, "_service", no_work)
+    assert main(["segment", str(folder), "--out", str(out), "--store", str(store)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert err.startswith(f"lidarseg: error: --out {out} exists and is not a folder")
+    assert out.read_text() == "not a folder"
+
+
+def test_output_folder_checks_a_missing_folder_and_leaves_nothing(tmp_path: Path) -> None:
+    assert cli.output_folder(tmp_path / "a" / "b", "--out") == tmp_path / "a" / "b"
+    assert not (tmp_path / "a").exists()
+    (tmp_path / "f").write_text("")
+    with pytest.raises(cli.InvalidParameter, match="cannot be made a folder"):
+        cli.output_folder(tmp_path / "f" / "sub", "--out")
+
+
+@pytest.mark.parametrize("argv", [["profiles", "list"], ["segment", "{scan}"]])
+def test_a_missing_store_is_exit_2_naming_it(
+    argv: list[str], scan_files: tuple[Path, Path], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Before: ``profiles list`` printed an empty list (exit 0), ``segment`` said "name one
+    with ?sensor=" (HTTP wording, and no sensor name helps without a store)."""
+    missing = tmp_path / "no-store"
+    args = [a.format(scan=scan_files[0]) for a in argv]
+    assert main([*args, "--store", str(missing)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"lidarseg: error: no model store at {missing}: give --store DIR (a folder "
+                   "of profiles) or set LIDARSEG_STORE")
+    assert not missing.exists()

@@ -35,6 +35,35 @@ def _progress(*args: Any, **kwargs: Any) -> Any:
     return progress(*args, **kwargs)
 
 
+def _output_folder(path: Path, what: str, hint: str = "") -> Path:
+    from app.cli import output_folder
+
+    return output_folder(path, what, hint)
+
+
+def _finite(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN: an IoU of a class with no scored point) as
+    None and numpy scalars / arrays as plain Python values: what strict JSON can hold."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def dumps_strict(obj: Any, **kwargs: Any) -> str:
+    """``obj`` as strict JSON (RFC 8259: no NaN / Infinity tokens, which ``json.loads`` of
+    most other languages refuses): non-finite numbers become null; ``allow_nan=False`` makes
+    any that slip through an error rather than invalid output."""
+    return json.dumps(_finite(obj), allow_nan=False, **kwargs)
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from app.fitting.evaluate import evaluate_files
 
@@ -49,7 +78,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         protocol=protocol,
     )
     if args.json:
-        print(json.dumps(result))
+        print(dumps_strict(result))
     else:
         print(
             f"sensor {result['sensor']} version {result['profile_version']}, "
@@ -57,7 +86,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
         for name, iou in result["iou"].items():
             print(f"  {name:10s} {iou if iou is not None else float('nan'):6.2f}")
-        print(f"  {'mIoU':8s} {result['miou']:6.2f}")
+        miou = result["miou"]
+        print(f"  {'mIoU':8s} {miou if miou is not None else float('nan'):6.2f}")
     return 0
 
 
@@ -153,9 +183,13 @@ def _fit_cache(args: argparse.Namespace) -> Any:
 
     if args.no_cache:
         return None
+    what = ("--cache-dir" if args.cache_dir else "the fit cache $LIDARSEG_FIT_CACHE"
+            if os.environ.get("LIDARSEG_FIT_CACHE") else "the fit cache")
     root = args.cache_dir or os.environ.get("LIDARSEG_FIT_CACHE") or str(
         Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lidarseg" / "fit")
-    return FitCache(Path(root))
+    # Checked before the fit: the cache is first written after a scan's work is done.
+    return FitCache(_output_folder(Path(root), what,
+                                   "; give --cache-dir DIR (a writable folder) or --no-cache"))
 
 
 def _fit_streamed(args: argparse.Namespace, report_dir: Path | None, t0: float) -> int:
@@ -165,8 +199,8 @@ def _fit_streamed(args: argparse.Namespace, report_dir: Path | None, t0: float) 
     from app.fitting.scans import LoadedPairs
 
     items = _fit_items(args)
-    svc = _service(args.store)
     cache = _fit_cache(args)
+    svc = _service(args.store)
     mapper = make_mapper(args.workers, args.scheduler)
     try:
         what = "mode table" if args.fit_cmd == "modes" else "fused classifier"
@@ -193,7 +227,7 @@ def _fit_streamed(args: argparse.Namespace, report_dir: Path | None, t0: float) 
         good = [it for it in items if it.name not in set(skipped)]
         _write_report(svc.store, args.sensor, int(result["version"]), report_dir,
                       LoadedPairs(good))
-    print(json.dumps(result, indent=2, default=float))
+    print(dumps_strict(result, indent=2, default=float))
     return 0
 
 
@@ -201,6 +235,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from app.fitting import build_store
 
     report_dir = Path(args.report) if getattr(args, "report", None) else None
+    if report_dir is not None:
+        # Before the fit: a report that cannot be written once the version is published
+        # failed the command with the new version already in the store.
+        _output_folder(report_dir, "--report", " (the report is a folder: index.html + PNGs)")
     t0 = time.perf_counter()
     if args.fit_cmd == "store":
         from app.cli import _store
@@ -233,7 +271,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         if report_dir is not None:
             _write_report(svc.store, args.sensor, int(result["version"]), report_dir,
                           [(s[2], s[3]) for s in sets])
-    print(json.dumps(result, indent=2, default=float))
+    print(dumps_strict(result, indent=2, default=float))
     return 0
 
 
@@ -273,11 +311,13 @@ def _labelled_scan_args(f: argparse.ArgumentParser) -> None:
 def add_fit_parsers(sub: Any) -> None:
     """The ``eval``, ``fit`` and ``transfer-labels`` sub-commands on ``sub`` (the
     ``add_subparsers`` object of the ``lidarseg`` parser)."""
+    from app.cli import finite_float  # app.cli imports this module: looked up when called
+
     s = sub.add_parser("eval", help="per-class IoU against labels (paper protocol)")
     s.add_argument("--sensor", required=True)
     s.add_argument("--scan", action="append", required=True)
     s.add_argument("--labels", action="append", required=True)
-    s.add_argument("--min-range", type=float, default=6.0)
+    s.add_argument("--min-range", type=finite_float(0.0), default=6.0, metavar="METRES")
     s.add_argument("--all-ranges", action="store_true")
     s.add_argument("--all-labelled", action="store_true",
                    help="score every labelled point: another class predicted as one of the "
@@ -335,6 +375,7 @@ def add_fit_parsers(sub: Any) -> None:
     s.add_argument("--to-scan", required=True)
     s.add_argument("--transform", required=True)
     s.add_argument("--out", required=True)
-    s.add_argument("--max-distance", type=float, default=0.5)
+    s.add_argument("--max-distance", type=finite_float(0.0, inclusive=False), default=0.5,
+                   metavar="METRES")
     s.set_defaults(func=cmd_transfer)
 

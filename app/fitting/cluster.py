@@ -78,6 +78,11 @@ class DaskMapper:
                 raise InvalidParameter("give --workers N or --scheduler ADDRESS, not both")
             try:
                 self.client = Client(scheduler, timeout=connect_timeout_s)
+            except ValueError as exc:  # distributed's address parsing: no port, bad scheme
+                raise InvalidParameter(
+                    f"--scheduler {scheduler!r} is not a Dask scheduler address ({exc}): give "
+                    "tcp://HOST:PORT, e.g. tcp://10.0.0.5:8786 (the address `dask scheduler` "
+                    "prints)") from exc
             except (OSError, TimeoutError) as exc:
                 raise BadInput(f"cannot reach the Dask scheduler at {scheduler}: {exc}; start "
                                "one with `dask scheduler` and `dask worker ADDRESS`") from exc

@@ -71,10 +71,16 @@ from app.pipeline.fused import SmoothingParams, point_confidence, smooth_labels
 from app.pipeline.segmenter import PROFILE_FILE, Q_FILE, Segmenter
 from app.profiles import QModel, SensorProfile
 from app.reports.ontology import class_name
-from app.scan import mask_impossible_intensity
+from app.scan import Scan, mask_impossible_intensity
 
 T = TypeVar("T")
 Progress = Callable[[Iterable[T], int, str], Iterable[T]]
+#: ``check(scan, profile, what)``: the scan masked as the service masks it, or
+#: NoMatchingProfile when it contradicts ``profile`` (``what`` names it in the message). The
+#: service's :func:`app.service.checked_fit_scan`, passed in so a fit of scan files refuses
+#: what ``/calibrate`` and ``/segment?sensor=`` refuse; a module-level function, so a plan
+#: holding it pickles to a Dask worker.
+ScanCheck = Callable[[Scan, SensorProfile, str], Scan]
 #: Per-scan samples are merged into the running sample once they hold this many rows (one
 #: sort per batch instead of one per scan).
 MERGE_BATCH_ROWS = 400_000
@@ -86,7 +92,8 @@ class FusedPlan:
 
     profile, q: featurise with this profile and Q(r). cfg: features and model settings.
     folds: the held-out parts. ontology: the label files' ids. base_files: a base version's
-    files whose mode table is scored on the held-out parts (None: not scored).
+    files whose mode table is scored on the held-out parts (None: not scored). check: what
+    every scan goes through as it is read (None: its impossible intensities masked only).
     """
 
     profile: SensorProfile
@@ -95,6 +102,7 @@ class FusedPlan:
     folds: FoldSpec
     ontology: str = "rellis"
     base_files: Mapping[str, bytes] | None = None
+    check: ScanCheck | None = None
 
     @property
     def n_subsets(self) -> int:
@@ -113,6 +121,7 @@ class FusedPlan:
         h.update(json.dumps(self.folds.to_dict(), sort_keys=True).encode())
         h.update(self.ontology.encode())
         hash_base_files(h, self.base_files)
+        hash_check(h, self.check)
         return h.hexdigest()
 
 
@@ -128,7 +137,8 @@ class ScanFailure:
 
     @classmethod
     def of(cls, item: ScanItem, exc: LidarSegError) -> ScanFailure:
-        kind = type(exc) if type(exc) in _PLAIN_ERRORS else BadInput
+        # A subclass (NoMatchingProfile, ScanTooExpensive) answers as its plain base does.
+        kind = next((k for k in _PLAIN_ERRORS if isinstance(exc, k)), BadInput)
         return cls(item.name, str(exc), kind, item.scan_path is not None)
 
     def error(self) -> LidarSegError:
@@ -226,6 +236,8 @@ class ScanPlan(Protocol):
     def ontology(self) -> str: ...
     @property
     def base_files(self) -> Mapping[str, bytes] | None: ...
+    @property
+    def check(self) -> ScanCheck | None: ...
 
     def digest(self) -> str: ...
 
@@ -247,8 +259,13 @@ def load_scan(item: ScanItem, plan: ScanPlan) -> LabelledScan:
     """Read and featurise one item as ``plan`` says (in a worker or here)."""
     seg, _ = _segmenters(plan)
     scan, raw = item.load()
-    # Intensities no sensor reports never reach a fit (as the service masks them).
-    scan = mask_impossible_intensity(scan, plan.profile.max_raw_intensity)
+    if plan.check is not None:
+        # Checked here, one scan at a time as it is read (a fit never holds them all): a scan
+        # of another sensor fails the fit before anything is published.
+        scan = plan.check(scan, plan.profile, f"scan {item.name}")
+    else:
+        # Intensities no sensor reports never reach a fit (as the service masks them).
+        scan = mask_impossible_intensity(scan, plan.profile.max_raw_intensity)
     return prepare_scan(seg, scan, raw, item.name, plan.ontology,
                         what=f"scan {item.name}")
 
@@ -278,6 +295,14 @@ def hash_base_files(h: Any, base_files: Mapping[str, bytes] | None) -> None:
     for name in sorted(base):
         if name not in (PROFILE_FILE, Q_FILE, "report.json", "checksums.json"):
             h.update(name.encode() + hashlib.sha256(base[name]).digest())
+
+
+def hash_check(h: Any, check: ScanCheck | None) -> None:
+    """Add what a plan checks its scans with to its digest: cached per-scan results of an
+    unchecked fit are never reused by a checked one, whose every scan must pass (an
+    unchecked plan's digest is as it was before plans could check)."""
+    if check is not None:
+        h.update(f"check:{check.__module__}.{check.__qualname__}".encode())
 
 
 def labelled_stats(d: LabelledScan, pfs: Sequence[PointFeatures], masks: Sequence[

@@ -24,9 +24,11 @@ from app.fitting.cluster import InProcessMapper, ScanMapper
 from app.fitting.fit_cache import FitCache, array_json, cache_key, json_array
 from app.fitting.fused_stream import (
     Progress,
+    ScanCheck,
     ScanFailure,
     base_reflectivity,
     hash_base_files,
+    hash_check,
     load_job,
     run_pass,
 )
@@ -41,13 +43,15 @@ from app.profiles import PAPER_CLASSES, QModel, SensorProfile
 
 @dataclass(frozen=True)
 class ModesPlan:
-    """How a mode-table refit reads and cuts its scans (sent once to every worker)."""
+    """How a mode-table refit reads and cuts its scans (sent once to every worker); ``check``
+    as in :class:`app.fitting.fused_stream.FusedPlan`."""
 
     profile: SensorProfile
     q: QModel | None
     folds: FoldSpec
     ontology: str
     base_files: Mapping[str, bytes]
+    check: ScanCheck | None = None
 
     @property
     def semantickitti(self) -> bool:
@@ -60,6 +64,7 @@ class ModesPlan:
         h.update(json.dumps(self.folds.to_dict(), sort_keys=True).encode())
         h.update(self.ontology.encode())
         hash_base_files(h, self.base_files)
+        hash_check(h, self.check)
         return h.hexdigest()
 
 

@@ -21,6 +21,7 @@ from app.fitting.fit_cache import FitCache
 from app.fitting.fused_stream import (
     FusedPlan,
     Progress,
+    ScanCheck,
     fit_fused_streaming,
     fused_model_entry,
     load_scan,
@@ -64,16 +65,19 @@ def refit_modes(
     *, sources: Sequence[str] = (), items: Sequence[ScanItem] = (), folds: FoldSpec = BLOCKS,
     ontology: str = "rellis", mapper: ScanMapper | None = None, cache: FitCache | None = None,
     skip_bad: bool = False, progress: Progress[Any] | None = None,
+    check: ScanCheck | None = None, base_version: int | None = None,
 ) -> FittedVersion:
     """A new version with the base version's α model and a mode table refitted on ``pairs``
     (uploads) and/or ``items`` (scan files), streamed scan by scan
     (:func:`app.fitting.modes_stream.fit_modes_streaming`); labels in ``ontology``:
-    ``"rellis"`` or ``"semantickitti"``."""
-    base = Segmenter.from_files(base_files)
+    ``"rellis"`` or ``"semantickitti"``; ``check``: what every scan goes through as it is
+    read (:data:`app.fitting.fused_stream.ScanCheck`); ``base_version``: the number of
+    ``base_files``' version, for the report."""
+    base = Segmenter.from_files(base_files, version=base_version)
     profile = base.profile
     items = list(items) + uploaded_items(pairs, sources)
     plan = ModesPlan(profile, base.q, folds.across([it.recording for it in items]), ontology,
-                     base_files)
+                     base_files, check)
     fit = fit_modes_streaming(plan, items, mapper=mapper, cache=cache, skip_bad=skip_bad,
                               progress=progress)
     table = fit.table
@@ -126,6 +130,8 @@ def refit_fused(
     cache: FitCache | None = None,
     skip_bad: bool = False,
     progress: Progress[Any] | None = None,
+    check: ScanCheck | None = None,
+    base_version: int | None = None,
 ) -> FittedVersion:
     """A new version with the base version's α model and mode table and a fused model fitted
     on ``pairs`` (uploads: the API's ``/calibrate/fused``) or ``items`` (scan files:
@@ -141,16 +147,18 @@ def refit_fused(
     ``"fused"`` / ``"modes"`` force the choice; the ``min_confidence`` is selected on the same
     parts. ``cfg`` defaults to the base version's fused configuration when it has one.
     ``ontology``: the label files' ids. ``extra``: statistics of scans of other recordings
-    added to every training set (never scored here).
+    added to every training set (never scored here). ``check``: what every scan goes through
+    as it is read (:data:`app.fitting.fused_stream.ScanCheck`). ``base_version``: the number
+    of ``base_files``' version, for the report.
     """
     t0 = time.perf_counter()
-    base = Segmenter.from_files(base_files)
+    base = Segmenter.from_files(base_files, version=base_version)
     if cfg is None:
         cfg = _base_fused_config(base)
     profile = base.profile
     items = list(items) + uploaded_items(pairs, sources)
     plan = FusedPlan(profile, base.q, cfg, folds.across([it.recording for it in items]),
-                     ontology, base_files)
+                     ontology, base_files, check)
     fit = fit_fused_streaming(plan, items, mapper=mapper, cache=cache, skip_bad=skip_bad,
                               extra=extra, progress=progress)
     validation = fit.validation
@@ -253,6 +261,7 @@ def refit_q(
     take_reference_parts: bool = False,
     fitter: QFitter | None = None,
     paired: bool = True,
+    reference_version: int | None = None,
 ) -> FittedVersion:
     """A new Velodyne-type version with Q(r) refitted from labelled scans (RELLIS-3D ids).
 
@@ -261,9 +270,10 @@ def refit_q(
     ``take_reference_parts`` the α model and mode table are copied from the reference version
     (the default store build does this). ``paired=False`` records that the scans are of
     different scenes (class maxima matched across scenes, e.g. SemanticKITTI against RELLIS-3D).
+    ``reference_version``: the number of ``reference_files``' version, for the report.
     """
     base_profile = SensorProfile.model_validate_json(base_files[PROFILE_FILE])
-    ref = Segmenter.from_files(reference_files)
+    ref = Segmenter.from_files(reference_files, version=reference_version)
     fitter = fit_q(ref.profile, base_profile, sets,
                    fitter if fitter is not None else QFitter())
     q = fitter.q_

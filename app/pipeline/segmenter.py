@@ -39,7 +39,7 @@ from app.pipeline.geometry import (
 )
 from app.profiles import EgoBox, QModel, SensorProfile
 from app.reports.ontology import class_name
-from app.scan import Grid, Scan
+from app.scan import Grid, Scan, check_intensity_scale
 from app.sensors.known import layout_of
 from app.sensors.velodyne import rings_from_order
 
@@ -225,11 +225,7 @@ class Segmenter:
         """The factor applied to the scan's intensity (explicit, or detected from the values)."""
         if intensity_scale is None:
             return self.profile.detect_intensity_scale(scan.intensity)
-        if not np.isfinite(intensity_scale) or intensity_scale <= 0:
-            raise InvalidParameter(
-                f"intensity_scale must be a positive finite number, got {intensity_scale}"
-            )
-        return float(intensity_scale)
+        return check_intensity_scale(intensity_scale)
 
     def organise(self, scan: Scan) -> Scan:
         """Attach the profile's range-image grid when the scan's point order really is one."""

@@ -123,16 +123,15 @@ class _Labeller:
 
 def segment_recording(args: argparse.Namespace) -> int:
     """``lidarseg segment REC --out DIR ...`` (see the module docstring)."""
-    from app.cli import _bar
+    from app.cli import _bar, output_folder
     from app.formats import write_labels
 
     path = Path(args.scan)
     if not args.out:
         raise InvalidParameter("segmenting a recording needs --out DIR for the label files")
     rec = open_recording(path, meta=args.meta, topic=args.topic)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InvalidParameter(f"--out {out} exists and is not a folder")
+    out = output_folder(Path(args.out), "--out",
+                        " (a recording is labelled into one .label file per scan there)")
     lab = _Labeller(args)
     writer = None
     try:

@@ -99,6 +99,8 @@ def test_modes_refit_publishes_activates_and_rolls_back(
     assert set(body["modes"]) == {"grass", "tree", "person", "bush", "puddle"}
     assert all(isinstance(v, float) and v > 0 for v in body["modes"].values())
     assert isinstance(body["report"], dict) and body["report"]
+    # The report names the version it was fitted from: the serving one.
+    assert body["report"]["base_version"] == 1
     # Published but not active: still serving version 1.
     store = ModelStore(store_dir)
     assert store.versions(OUSTER) == [1, 2] and store.active_version(OUSTER) == 1
@@ -121,6 +123,13 @@ def test_modes_refit_publishes_activates_and_rolls_back(
     report = client.get(f"/profiles/{OUSTER}/versions/3/report").json()
     stored = json.loads(ModelStore(store_dir).verify(OUSTER, 3)["report.json"])
     assert report == to_jsonable(stored)
+    # Refitted while version 3 serves: fitted from 3.
+    resp = client.post(f"/profiles/{OUSTER}/activate", params={"version": 3}, headers=admin)
+    assert resp.status_code == 200, resp.text
+    resp = client.post("/calibrate/modes", params={"sensor": OUSTER}, files=mode_parts(sim_fit),
+                       headers=admin)
+    assert resp.status_code == 201, resp.text
+    assert resp.json()["version"] == 4 and resp.json()["report"]["base_version"] == 3
 
 
 def test_q_refit_publishes_a_velodyne_version(
@@ -135,6 +144,8 @@ def test_q_refit_publishes_a_velodyne_version(
     lo, hi = body["domain"]
     assert 0 <= lo < hi
     assert len(body["coefficients"]) >= 1 and all(np.isfinite(body["coefficients"]))
+    assert body["report"]["reference_profile"] == OUSTER
+    assert body["report"]["reference_version"] == 1
 
 
 def test_q_refit_of_the_reference_profile_is_422(

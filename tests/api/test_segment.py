@@ -211,6 +211,26 @@ def test_invalid_intensity_scale_is_422_naming_the_parameter(
     assert_error(resp, 422, contains="intensity_scale")
 
 
+@pytest.mark.parametrize("value", ["1e39", "1e308", "1e-39", "1e-300"])
+def test_an_intensity_scale_outside_float32_is_422(
+    client: TestClient, sim: SimulatedScan, value: str
+) -> None:
+    # float32(1e39) is inf and float32(1e-300) is 0: every intensity would become inf or 0.
+    resp = post(client, kitti_bytes(sim.scan), sensor=OUSTER, intensity_scale=value)
+    assert_error(resp, 422, contains="within float32's range")
+
+
+@pytest.mark.parametrize("sensor", [OUSTER, None])
+def test_an_intensity_scale_that_makes_every_intensity_impossible_is_422(
+    client: TestClient, sim: SimulatedScan, sensor: str | None
+) -> None:
+    # Finite in float32, but every return would be masked as impossible and labelled 0.
+    params = {"intensity_scale": "3e38"} | ({"sensor": sensor} if sensor else {})
+    resp = post(client, kitti_bytes(sim.scan), **params)
+    err = assert_error(resp, 422, contains="intensity_scale=3e+38 puts every intensity")
+    assert "ouster-os1-64" in err
+
+
 def test_routing_without_sensor(
     client: TestClient, sim: SimulatedScan, sim_velodyne: SimulatedScan
 ) -> None:

@@ -154,6 +154,24 @@ def test_bad_input_exits_2_and_leaves_the_store(capsys: pytest.CaptureFixture[st
     assert _digest(store) == before
 
 
+@pytest.mark.parametrize("out", ["{file}", "{file}/sub"])
+def test_an_out_that_cannot_be_a_folder_is_exit_2_before_any_scan(
+    capsys: pytest.CaptureFixture[str], store: Path, tmp_path: Path, out: str
+) -> None:
+    """The check ``segment FOLDER --out`` and ``fit --report`` share (app.cli.output_folder):
+    a path under a file was an internal error (NotADirectoryError) after the first scan."""
+    pcap = REC / "OS-1-32-G_v2.1.1_1024x10.pcap"
+    require(pcap)
+    a_file = tmp_path / "labels.txt"
+    a_file.write_text("")
+    target = out.format(file=a_file)
+    code, _, err = _run(capsys, "segment", str(pcap), "--meta",
+                        str(REC / "OS-1-32-G_v2.1.1_1024x10.json"), "--sensor", "ouster-os1-64",
+                        "--out", target, "--store", str(store))
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith(f"lidarseg: error: --out {target}")
+
+
 def _pointcloud_bag(path: Path, scans: list[Scan]) -> None:
     """A PointCloud2 bag written with rosbags (labels 0: only the points matter here)."""
     with PointCloudBagWriter(path, topic="/velodyne_points") as w:
