@@ -126,3 +126,21 @@ def http_status(exc: BaseException) -> int:
 def is_client_error(exc: BaseException) -> bool:
     """True when ``exc`` is the caller's fault (a 4xx): the CLI exits 2 for these."""
     return 400 <= http_status(exc) < 500
+
+
+def first_error(exc: Exception, *, field: bool = True) -> str:
+    """The first error of a pydantic ``ValidationError`` (a ValueError) as one clause,
+    ``"model: String should have at most 80 characters"`` (without the field with
+    ``field=False``); any other ValueError's first line. pydantic's own text lists every error
+    over several lines with the input echoed and a URL: no sentence for a client."""
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        found = errors()
+        if found:
+            first = found[0]
+            msg = str(first.get("msg", "")).removeprefix("Value error, ")
+            loc = ".".join(str(p) for p in first.get("loc", ()))
+            return f"{loc}: {msg}" if field and loc else msg
+    lines = str(exc).splitlines()
+    return lines[0] if lines else type(exc).__name__
+

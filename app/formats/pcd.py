@@ -23,7 +23,7 @@ import numpy as np
 from pypcd4 import Encoding, MetaData, PointCloud
 from pypcd4.pypcd4 import HEADER_PATTERN, NUMPY_TYPE_TO_PCD_TYPE, PCD_TYPE_TO_NUMPY_TYPE
 
-from app.errors import BadInput, InvalidParameter
+from app.errors import BadInput, InvalidParameter, first_error
 from app.formats._common import (
     check_no_trailing_data,
     check_point_count,
@@ -116,12 +116,8 @@ def _parse_header(fp: io.BytesIO) -> tuple[MetaData, list[str]]:
         # ValueError: int() / float() of a header value, or pydantic's ValidationError (a
         # ValueError) for a value out of range; IndexError: a keyword followed by no value
         # that pypcd4's pattern still matches ("WIDTH  ,5").
-        errors = getattr(exc, "errors", None)
-        if callable(errors):
-            first = errors()[0]
-            detail = f"{'.'.join(str(p) for p in first['loc'])}: {first['msg']}"
-        else:
-            detail = describe_exception(exc)
+        detail = (first_error(exc) if callable(getattr(exc, "errors", None))
+                  else describe_exception(exc))
         raise BadInput(f"the PCD header is invalid ({detail}); send {_EXPECTED}") from exc
     raw = _raw_field_tokens(lines)
     n_fields = len(meta.fields)

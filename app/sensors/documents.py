@@ -5,13 +5,16 @@ Python's RecursionError (an internal error) and 5,000 of them in YAML take PyYAM
 Real documents nest a few levels (the Ouster metadata 4, the ROS driver's YAML 3), so the
 flow brackets are counted before parsing and anything deeper than :data:`MAX_NESTING` is
 refused in one sentence; :func:`parse_guard` turns a RecursionError that gets past the count
-(e.g. YAML block sequences ``- - - ...``) into the same refusal.
+(e.g. YAML block sequences ``- - - ...``) into the same refusal. :func:`check_strings` refuses
+strings no sensor writes (over :data:`MAX_STRING_CHARS`, or with control characters) before
+a native parser sees them.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 
@@ -19,6 +22,9 @@ from app.errors import InvalidParameter
 
 #: Deepest nesting of brackets accepted in an uploaded sensor document.
 MAX_NESTING = 32
+#: Longest string (key or value) accepted in a parsed sensor document: the real Ouster
+#: metadata files in ../shared/data hold none over 101 characters.
+MAX_STRING_CHARS = 1024
 
 _OPEN = np.frombuffer(b"[{", dtype=np.uint8)
 _CLOSE = np.frombuffer(b"]}", dtype=np.uint8)
@@ -47,6 +53,39 @@ def check_nesting(text: str | bytes, what: str) -> None:
     :data:`MAX_NESTING`."""
     if nesting_depth(text) > MAX_NESTING:
         raise _too_deep(what)
+
+
+def check_strings(doc: Any, what: str, max_chars: int = MAX_STRING_CHARS) -> None:
+    """InvalidParameter when a key or string value of the parsed ``doc`` (the ``what``) is
+    longer than ``max_chars`` or holds a control character: no sensor writes either, and the
+    native parsers they reach were never meant for them (ouster-sdk crashes the process on a
+    30,000-character ``prod_line``). ``doc`` nests at most :data:`MAX_NESTING` levels
+    (:func:`check_nesting` first)."""
+    stack: list[tuple[Any, str]] = [(doc, "")]
+    while stack:
+        node, path = stack.pop()
+        if isinstance(node, dict):
+            for key, value in node.items():
+                _check_string(str(key), f"{path}.{key}" if path else str(key), what, max_chars)
+                stack.append((value, f"{path}.{key}" if path else str(key)))
+        elif isinstance(node, list):
+            stack.extend((v, f"{path}[{i}]") for i, v in enumerate(node))
+        elif isinstance(node, str):
+            _check_string(node, path, what, max_chars)
+
+
+def _check_string(text: str, path: str, what: str, max_chars: int) -> None:
+    shown = path if len(path) <= 60 else path[:57] + "..."
+    if len(text) > max_chars:
+        raise InvalidParameter(
+            f"the {what} holds a string of {len(text)} characters at {shown!a}; a sensor's "
+            f"document has none over {max_chars}: send the file as the sensor wrote it"
+        )
+    if any(ord(c) < 32 or ord(c) == 127 for c in text):
+        raise InvalidParameter(
+            f"the {what} holds a control character at {shown!a}; send the file as the "
+            "sensor wrote it"
+        )
 
 
 @contextmanager

@@ -36,6 +36,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from app.errors import InvalidParameter
 
 SensorFamily = Literal["ouster", "velodyne"]
+#: Longest sensor model name (an Ouster ``prod_line`` such as "OS-1-64", a Velodyne model).
+MAX_MODEL_CHARS = 80
 #: Where a profile's intensity comes from: an Ouster's SIGNAL (photon counts) or REFLECTIVITY
 #: (the sensor's own calibrated 8-bit value) channel, or a Velodyne's intensity byte.
 IntensityChannel = Literal["SIGNAL", "REFLECTIVITY", "INTENSITY", "REMISSION"]
@@ -79,7 +81,7 @@ class BeamLayout(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     family: SensorFamily
-    model: str = Field(min_length=1, max_length=80)
+    model: str = Field(min_length=1, max_length=MAX_MODEL_CHARS)
     beams: int = Field(ge=2, le=512)
     elevations_deg: tuple[float, ...]
     azimuth_offsets_deg: tuple[float, ...] = ()

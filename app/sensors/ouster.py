@@ -29,10 +29,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.errors import InvalidParameter
+from app.errors import InvalidParameter, first_error
 from app.scan import Grid, Scan
-from app.sensors.documents import check_nesting, parse_guard
-from app.sensors.layout import BeamLayout, check_elevations
+from app.sensors.documents import check_nesting, check_strings, parse_guard
+from app.sensors.layout import MAX_MODEL_CHARS, BeamLayout, check_elevations
 
 #: Columns per frame an Ouster lidar mode can have.
 OUSTER_COLUMNS = (512, 1024, 2048, 4096)
@@ -84,12 +84,30 @@ def sensor_info(metadata: str | bytes | Mapping[str, Any]) -> Any:
         ) from exc
     if not isinstance(parsed, dict):
         raise InvalidParameter("the Ouster metadata must be a JSON object")
+    _check_prod_line(parsed)  # the specific sentence first
+    check_strings(parsed, "Ouster metadata")
     try:
         return _sdk().SensorInfo(text)
     except Exception as exc:  # ouster-sdk raises RuntimeError / ValueError with its findings
         raise InvalidParameter(
             f"ouster-sdk refuses the metadata: {_first_sentence(str(exc))}"
         ) from exc
+
+
+def _check_prod_line(doc: dict[str, Any]) -> None:
+    """InvalidParameter when the metadata's ``prod_line`` (top level in legacy metadata, in
+    ``sensor_info`` otherwise) is longer than a model name may be. Checked before ouster-sdk
+    sees it: SensorInfo matches it natively and a long one overflows the stack (measured with
+    ouster-sdk in this venv: 5,000 characters parse, 30,000 end the process with SIGSEGV, in
+    the worker that reads it)."""
+    info = doc.get("sensor_info")
+    for holder in (doc, info if isinstance(info, dict) else {}):
+        line = holder.get("prod_line")
+        if isinstance(line, str) and len(line) > MAX_MODEL_CHARS:
+            raise InvalidParameter(
+                f"the Ouster metadata's prod_line has {len(line)} characters; a product line "
+                f"has at most {MAX_MODEL_CHARS} (e.g. OS-1-64)"
+            )
 
 
 def channels(info: Any) -> list[str]:
@@ -159,8 +177,10 @@ def layout_from_info(info: Any) -> BeamLayout:
             serial=str(info.sn),
             source=f"Ouster metadata (firmware {info.fw_rev}) read by ouster-sdk",
         )
-    except ValueError as exc:
-        raise InvalidParameter(f"the Ouster metadata is not a real calibration: {exc}") from exc
+    except ValueError as exc:  # pydantic's ValidationError: its first error is the sentence
+        raise InvalidParameter(
+            f"the Ouster metadata is not a real calibration: {first_error(exc)}"
+        ) from exc
 
 
 def layout_from_metadata(metadata: str | bytes | Mapping[str, Any]) -> BeamLayout:

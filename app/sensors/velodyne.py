@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
-from app.errors import InvalidParameter
+from app.errors import InvalidParameter, first_error
 from app.sensors.documents import check_nesting, parse_guard
 from app.sensors.layout import BeamLayout, check_elevations
 
@@ -145,13 +145,10 @@ def layout_from_calibration(text: str | bytes, *, source: str = "") -> BeamLayou
             intensity_channel="INTENSITY",
             source=source or "ROS velodyne driver calibration YAML",
         )
-    except ValueError as exc:
-        # pydantic's ValidationError (a ValueError) lists every error over several lines with
-        # a URL: the first error's own message is the sentence.
-        errors = getattr(exc, "errors", None)
-        why = (str(errors()[0].get("msg", exc)).removeprefix("Value error, ")
-               if callable(errors) and errors() else str(exc).splitlines()[0])
-        raise InvalidParameter(f"the Velodyne calibration is not a real one: {why}") from exc
+    except ValueError as exc:  # pydantic's ValidationError: its first error is the sentence
+        raise InvalidParameter(
+            f"the Velodyne calibration is not a real one: {first_error(exc, field=False)}"
+        ) from exc
 
 
 def ring_elevations(

@@ -55,3 +55,19 @@ def test_a_calibration_pydantic_refuses_gets_one_sentence() -> None:
     message = str(info.value)
     assert message == ("the Velodyne calibration is not a real one: beam elevations must be "
                        "distinct (one per beam)")
+
+
+def test_first_error_is_one_clause_of_a_pydantic_error() -> None:
+    from pydantic import BaseModel, Field, ValidationError
+
+    from app.errors import first_error
+
+    class M(BaseModel):
+        model: str = Field(max_length=3)
+
+    with pytest.raises(ValidationError) as info:
+        M(model="toolong")
+    assert first_error(info.value) == "model: String should have at most 3 characters"
+    assert first_error(info.value, field=False) == "String should have at most 3 characters"
+    assert first_error(ValueError("first line\nsecond")) == "first line"
+

@@ -11,6 +11,8 @@ from __future__ import annotations
 import copy
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -96,6 +98,46 @@ def test_beams_closer_than_any_real_sensor_are_refused() -> None:
     alt[1] = alt[0] - 0.001  # still strictly decreasing, distinct to 4 decimals
     msg = _one_sentence(doc)
     assert "apart" in msg and f"{MIN_BEAM_SEPARATION_DEG:g}" in msg
+
+
+def test_a_long_prod_line_is_refused_before_ouster_sdk_crashes_on_it() -> None:
+    """ouster-sdk's SensorInfo ends the process with SIGSEGV on a 30,000-character prod_line
+    (measured): run in a child, so that without the check this test fails instead of pytest."""
+    require(OS1_128)
+    code = (
+        "import json, sys\n"
+        "from app.errors import InvalidParameter\n"
+        "from app.sensors.ouster import layout_from_metadata\n"
+        f"doc = json.loads(open({str(OS1_128)!r}).read())\n"
+        "doc['prod_line'] = 'A' * 30000\n"
+        "try:\n"
+        "    layout_from_metadata(json.dumps(doc))\n"
+        "except InvalidParameter as exc:\n"
+        "    print(exc)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=REPO, timeout=120)
+    assert done.returncode == 0, (done.returncode, done.stderr[-500:])
+    assert "prod_line has 30000 characters; a product line has at most 80" in done.stdout
+
+
+def test_a_prod_line_too_long_for_a_model_name_is_one_sentence() -> None:
+    doc = _meta()
+    doc["prod_line"] = "OS-1-128" + "X" * 200
+    assert "prod_line has 208 characters" in _one_sentence(doc)
+
+
+@pytest.mark.parametrize("where", ["prod_line", "image_rev"])
+def test_control_characters_in_a_string_are_refused(where: str) -> None:
+    doc = _meta()
+    doc[where] = "OS-1-128\r\nX-Evil: 1"
+    assert f"control character at '{where}'" in _one_sentence(doc)
+
+
+def test_a_string_longer_than_any_sensor_writes_is_refused() -> None:
+    doc = _meta()
+    doc["image_rev"] = "v" * 5000
+    assert "string of 5000 characters at 'image_rev'" in _one_sentence(doc)
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in RECORDINGS.glob("*.json")) or ["none"])
