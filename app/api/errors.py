@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import re
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -16,6 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
+from starlette.routing import Match
 
 from app.api.metrics import count_error
 from app.errors import LidarSegError, Overloaded, Unauthorized, http_status
@@ -66,6 +67,39 @@ def validation_message(errors: Sequence[Any]) -> str:
     return "; ".join(parts) or "the request parameters are invalid"
 
 
+def _flat_routes(routes: Sequence[Any]) -> Iterable[Any]:
+    """The app's routes with included routers expanded, each matching its full path.
+
+    Recent FastAPI (0.168 here) keeps an included router as one opaque route and exposes its
+    routes, prefix applied, through ``iter_route_contexts`` (what its OpenAPI generation
+    uses); older versions copy them flat into the app's route list.
+    """
+    try:
+        from fastapi.routing import iter_route_contexts
+    except ImportError:
+        return routes
+    return iter_route_contexts(routes)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app serves at the request's path, sorted.
+
+    Starlette's 405 names only the methods of the *first* route whose path matched, so
+    ``PUT /profiles`` said "allowed: GET" although ``POST /profiles`` (admin) exists too.
+    Routes without a method list (mounts, websockets) are left out.
+    """
+    found: set[str] = set()
+    for route in _flat_routes(request.app.router.routes):
+        methods = getattr(route, "methods", None)
+        if not methods:
+            continue
+        # A copy, so that the request's own scope stays as it is whatever a route adds to it.
+        match, _ = route.matches(dict(request.scope))
+        if match != Match.NONE:
+            found.update(methods)
+    return sorted(found)
+
+
 async def _domain_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, LidarSegError)
     status = http_status(exc)
@@ -98,14 +132,18 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
 async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     count_error(f"http_{exc.status_code}")
+    headers = dict(exc.headers or {})
     if exc.status_code == 404:
         message = f"no endpoint at {request.url.path[:100]!r}; see /docs for the API"
     elif exc.status_code == 405:
-        allowed = (exc.headers or {}).get("Allow", "")
+        # No route with methods here (e.g. a 405 from the static files mount): keep its own.
+        allowed = ", ".join(allowed_methods(request)) or headers.get("Allow", "")
+        if allowed:
+            headers["Allow"] = allowed
         message = f"method {request.method} is not allowed here; allowed: {allowed or 'none'}"
     else:
         message = exc.detail if isinstance(exc.detail, str) else "the request was refused"
-    return error_response(exc.status_code, message, dict(exc.headers or {}))
+    return error_response(exc.status_code, message, headers)
 
 
 async def _client_gone(request: Request, exc: Exception) -> JSONResponse:

@@ -18,11 +18,14 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 from app.errors import BadInput, UnsupportedMediaType
 from app.scan import Scan
 from app.sensors.layout import BeamLayout
+from app.sensors.ouster import first_sentence
+
+T = TypeVar("T")
 
 #: File suffixes read as recordings (a ROS 2 bag may also be a folder with metadata.yaml).
 RECORDING_SUFFIXES = (".pcap", ".osf", ".bag", ".mcap", ".db3")
@@ -59,6 +62,42 @@ class Recording(Protocol):
     def __iter__(self) -> Iterator[RecordedScan]: ...
 
     def length_hint(self) -> int | None: ...
+
+
+def reader_error(library: str, name: str, exc: BaseException,
+                 scans: int | None = None) -> BadInput:
+    """A reader library's failure on the file ``name`` as one sentence.
+
+    Used both when the file is opened (``scans`` None) and when it fails mid-way, after
+    ``scans`` scans were read: a damaged file often has an intact index and fails only at
+    the first damaged chunk, so the count tells the user how much of it is still good.
+    ``library`` names the reader; ouster-sdk reads bags through rosbags, so a rosbags
+    exception is credited to rosbags, the library whose message the user sees.
+    """
+    inner = exc.get_sub_exception() if hasattr(exc, "get_sub_exception") else exc
+    if type(inner).__module__.split(".")[0] == "rosbags":
+        library = "rosbags"
+    if scans is None:
+        where = name
+    elif scans == 0:
+        where = f"{name} before its first scan"
+    elif scans == 1:
+        where = f"{name} past its first scan"
+    else:
+        where = f"{name} past its first {scans} scans"
+    return BadInput(f"{library} cannot read {where}: {first_sentence(str(inner))}")
+
+
+def next_read(items: Iterator[T], library: str, name: str, scans: int) -> T | None:
+    """The next item a reader library yields (None at its end), its failure as BadInput.
+
+    Only the library's own step is guarded, so a bug in lidarseg's handling of an item still
+    surfaces as an internal error instead of being blamed on the file.
+    """
+    try:
+        return next(items, None)
+    except Exception as exc:  # rosbags' ReaderError, ouster-sdk's RuntimeError/ValueError...
+        raise reader_error(library, name, exc, scans) from exc
 
 
 def is_recording(path: Path) -> bool:

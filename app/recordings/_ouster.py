@@ -6,21 +6,22 @@ from collections.abc import Iterator
 from typing import Any
 
 from app.errors import BadInput, InvalidParameter
-from app.recordings import RecordedScan
+from app.recordings import RecordedScan, next_read, reader_error
 from app.sensors.layout import BeamLayout
-from app.sensors.ouster import FrameConverter, _first_sentence
+from app.sensors.ouster import FrameConverter
 
 
 def open_ouster_source(url: str, what: str, **kwargs: Any) -> Any:
-    """``ouster.sdk.open_source(url, **kwargs)``; its failures as one-sentence BadInput."""
+    """``ouster.sdk.open_source(url, **kwargs)``; its failures as one-sentence BadInput.
+
+    ``what`` names the file in the message (e.g. "the pcap x.pcap").
+    """
     from ouster.sdk import open_source
 
     try:
         return open_source(url, **kwargs)
-    except Exception as exc:  # SourceURLException wraps the real reason
-        inner = exc.get_sub_exception() if hasattr(exc, "get_sub_exception") else exc
-        raise BadInput(f"ouster-sdk cannot read the {what}: "
-                       f"{_first_sentence(str(inner))}") from exc
+    except Exception as exc:  # SourceURLException wraps the real reason (reader_error unwraps)
+        raise reader_error("ouster-sdk", what, exc) from exc
 
 
 class OusterFrames:
@@ -29,8 +30,10 @@ class OusterFrames:
     kind = "ouster"
     topic: str | None = None
 
-    def __init__(self, source: Any, sensor_index: int = 0) -> None:
+    def __init__(self, source: Any, name: str, sensor_index: int = 0) -> None:
+        """``source``: an open ouster-sdk frame-set source; ``name``: its file, for messages."""
         self._source = source
+        self.name = name
         self._idx = sensor_index
         infos = source.sensor_info
         if not infos:
@@ -52,7 +55,9 @@ class OusterFrames:
     def __iter__(self) -> Iterator[RecordedScan]:
         h, w = self.converter.h, self.converter.w
         n = 0
-        for frames in self._source:
+        frame_sets = iter(self._source)
+        # ouster-sdk reads lazily: a damaged chunk mid-file fails here, not at open time.
+        while (frames := next_read(frame_sets, "ouster-sdk", self.name, n)) is not None:
             frame = frames[self._idx] if len(frames) > self._idx else None
             if frame is None:
                 continue

@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import BadInput, InvalidParameter
-from app.recordings import RecordedScan
+from app.recordings import RecordedScan, next_read, reader_error
 from app.recordings._ouster import OusterFrames, open_ouster_source
 from app.scan import Grid, Scan
 from app.sensors.layout import BeamLayout
@@ -42,7 +42,7 @@ def _reader(path: Path) -> Any:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_FOXY))
         reader.open()
     except Exception as exc:  # rosbags' ReaderError and friends
-        raise BadInput(f"rosbags cannot read {path.name}: {exc}") from exc
+        raise reader_error("rosbags", path.name, exc) from exc
     return reader
 
 
@@ -84,7 +84,7 @@ def _packet_recording(path: Path, index: int, topic: str, meta: str | Path | Non
     kwargs: dict[str, Any] = {"sensor_idx": index}
     if meta is not None:
         kwargs["meta"] = [str(meta)]
-    rec = OusterFrames(open_ouster_source(str(path), "bag", **kwargs), 0)
+    rec = OusterFrames(open_ouster_source(str(path), f"the bag {path.name}", **kwargs), path.name)
     rec.kind = "bag"
     rec.topic = topic
     return rec
@@ -151,7 +151,11 @@ class PointCloud2Recording:
         reader = _reader(self.path)
         try:
             conns = [c for c in reader.connections if c.topic == self.topic]
-            for i, (conn, stamp, raw) in enumerate(reader.messages(connections=conns)):
+            messages = reader.messages(connections=conns)
+            i = 0
+            # rosbags reads chunks lazily: a damaged one mid-bag fails here, not at open time.
+            while (item := next_read(messages, "rosbags", self.path.name, i)) is not None:
+                conn, stamp, raw = item
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
                 except Exception as exc:
@@ -160,6 +164,7 @@ class PointCloud2Recording:
                 fields = {"ring": scan.extra["ring"]} if "ring" in scan.extra else {}
                 yield RecordedScan(i, scan, shape, int(stamp), str(msg.header.frame_id) or "lidar",
                                    fields)
+                i += 1
         finally:
             reader.close()
 

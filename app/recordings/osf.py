@@ -13,4 +13,4 @@ class OsfRecording(OusterFrames):
     kind = "osf"
 
     def __init__(self, path: Path) -> None:
-        super().__init__(open_ouster_source(str(path), "OSF file"))
+        super().__init__(open_ouster_source(str(path), f"the OSF file {path.name}"), path.name)

@@ -22,4 +22,5 @@ class PcapRecording(OusterFrames):
         if not mp.is_file():
             raise BadInput(f"no such metadata file: {mp}")
         sensor_info(mp.read_bytes())  # bad metadata: one sentence before ouster-sdk's own
-        super().__init__(open_ouster_source(str(path), "pcap", meta=[str(mp)]))
+        super().__init__(open_ouster_source(str(path), f"the pcap {path.name}", meta=[str(mp)]),
+                         path.name)

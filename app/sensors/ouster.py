@@ -49,7 +49,7 @@ def _sdk() -> Any:
     return core
 
 
-def _first_sentence(text: str) -> str:
+def first_sentence(text: str) -> str:
     """The first line of an ouster-sdk error, without its "ERROR:" prefix."""
     for line in str(text).splitlines():
         line = line.strip().removeprefix("ERROR:").strip()
@@ -90,7 +90,7 @@ def sensor_info(metadata: str | bytes | Mapping[str, Any]) -> Any:
         return _sdk().SensorInfo(text)
     except Exception as exc:  # ouster-sdk raises RuntimeError / ValueError with its findings
         raise InvalidParameter(
-            f"ouster-sdk refuses the metadata: {_first_sentence(str(exc))}"
+            f"ouster-sdk refuses the metadata: {first_sentence(str(exc))}"
         ) from exc
 
 

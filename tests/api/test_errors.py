@@ -4,6 +4,7 @@ unknown routes, and unexpected exceptions (500 with a request id, traceback only
 from __future__ import annotations
 
 import logging
+import re
 from pathlib import Path
 
 import pytest
@@ -99,3 +100,48 @@ def test_an_overload_refusal_is_not_logged_as_an_error(
     failed = [lvl for lvl, msg in records if "ModelLoadError" in msg]
     assert refused == [logging.INFO], records
     assert failed == [logging.ERROR], records
+
+
+def _served(client: TestClient) -> dict[str, set[str]]:
+    """Path template -> methods, from the app's own OpenAPI document (independent of the
+    route matching under test)."""
+    paths = client.app.openapi()["paths"]  # type: ignore[attr-defined]
+    return {path: {m.upper() for m in ops} for path, ops in paths.items()}
+
+
+def _concrete(template: str) -> str:
+    return re.sub(r"\{[^}]+\}", "x1", template)
+
+
+def _expected_allow(served: dict[str, set[str]], path: str) -> set[str]:
+    """Methods of every template whose pattern ({param}: one path segment) matches ``path``."""
+    found: set[str] = set()
+    for template, methods in served.items():
+        if re.fullmatch(re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(template)), path):
+            found |= methods
+    return found
+
+
+@pytest.mark.parametrize("method", ["PUT", "OPTIONS", "DELETE", "PATCH"])
+def test_405_on_profiles_lists_get_and_post(client: TestClient, method: str) -> None:
+    """Starlette names only the first route whose path matched: it said "allowed: GET"."""
+    resp = client.request(method, "/profiles")
+    msg = assert_error(resp, 405)
+    assert set(resp.headers["Allow"].split(", ")) == {"GET", "POST"}
+    assert msg == f"method {method} is not allowed here; allowed: GET, POST"
+
+
+def test_405_allow_is_every_method_served_at_the_path(client: TestClient) -> None:
+    served = _served(client)
+    paths = sorted({_concrete(t) for t in served})
+    assert {"/profiles", "/profiles/x1", "/profiles/x1/activate", "/segment"} <= set(paths)
+    assert any(p.startswith("/calibrate/") for p in paths)
+    assert _expected_allow(served, "/profiles") == {"GET", "POST"}
+    for path in paths:
+        expected = _expected_allow(served, path)
+        method = next(m for m in ("PUT", "DELETE", "PATCH", "POST", "GET") if m not in expected)
+        resp = client.request(method, path)
+        assert resp.status_code == 405, (path, method, resp.text)
+        assert set(resp.headers["Allow"].split(", ")) == expected, path
+        allowed = resp.json()["error"].split("; allowed: ")[1]
+        assert set(allowed.split(", ")) == expected, path

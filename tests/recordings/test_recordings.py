@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from app.cli import main
+from app.errors import BadInput
 from app.recordings import RecordedScan, open_recording
 from app.recordings.bag import PointCloudBagWriter
 from app.scan import Scan
@@ -213,3 +217,87 @@ def test_pointcloud2_bags(capsys: pytest.CaptureFixture[str],
             {"names": [f.name for f in msg.fields], "offsets": [f.offset for f in msg.fields],
              "formats": ["<f4"] * 4 + ["<u4"], "itemsize": msg.point_step}))
         np.testing.assert_array_equal(rec["label"], first)
+
+
+def _overwrite(path: Path, offset: int, size: int) -> None:
+    """Overwrite ``size`` bytes of ``path`` at ``offset`` with 0xFF (a damaged copy)."""
+    data = bytearray(path.read_bytes())
+    data[offset:offset + size] = b"\xff" * size
+    path.write_bytes(bytes(data))
+
+
+def test_a_bag_damaged_mid_file_is_exit_2_naming_it(
+    capsys: pytest.CaptureFixture[str], store: Path, tmp_path: Path
+) -> None:
+    """Its index is intact, so it opens; ouster-sdk's bag source then met rosbags' ReaderError
+    while reading packets, which was an internal error (exit 1)."""
+    good = REC / "512x10_raw.bag"
+    require(good)
+    code, _, err = _run(capsys, "profiles", "create", "bag512", "--from", "ouster-os1-64",
+                        "--ouster-metadata", str(good), "--store", str(store))
+    assert code == 0, err
+    bad = tmp_path / "ff.bag"
+    shutil.copyfile(good, bad)
+    _overwrite(bad, bad.stat().st_size // 3, 4096)
+    code, _, err = _run(capsys, "segment", str(bad), "--store", str(store), "--sensor", "bag512",
+                        "--out", str(tmp_path / "out"))
+    errors = [ln for ln in err.splitlines() if "lidarseg:" in ln]
+    assert code == 2 and len(errors) == 1, err
+    assert "lidarseg: error: rosbags cannot read ff.bag before its first scan:" in errors[0]
+
+
+def test_a_pointcloud2_bag_damaged_mid_file_names_the_scans_read(
+    capsys: pytest.CaptureFixture[str], store: Path, tmp_path: Path
+) -> None:
+    """The third message's record header is damaged: two scans read, then one sentence."""
+    require(RELLIS_VLP_SCAN)
+    a = np.fromfile(RELLIS_VLP_SCAN, dtype="<f4").reshape(-1, 4)
+    bag = tmp_path / "pc.bag"
+    _pointcloud_bag(bag, [Scan(a[:, :3], a[:, 3])] * 4)
+    # ROS 1 message data records are the ones with header field op=0x02.
+    raw = bag.read_bytes()
+    third = [m.start() for m in re.finditer(b"op=\x02", raw)][2]
+    _overwrite(bag, third - 8, 48)
+    read = []
+    with pytest.raises(BadInput, match=r"^rosbags cannot read pc\.bag past its first 2 scans: "):
+        for item in open_recording(bag):
+            read.append(item.index)
+    assert read == [0, 1]
+    code, _, err = _run(capsys, "segment", str(bag), "--store", str(store),
+                        "--out", str(tmp_path / "out"))
+    assert code == 2 and "past its first 2 scans" in err and "internal error" not in err
+
+
+class _FailsAfterOne:
+    """An ouster-sdk source whose reading fails after its first frame set.
+
+    ouster-sdk 1.0 tolerates damaged pcaps (it drops the bad packets) and rejects a damaged
+    OSF as a whole (no scans, exit 2 "holds no complete scan"), so no real file makes it raise
+    mid-file; its C++ readers would raise RuntimeError, as simulated here on real frames.
+    """
+
+    def __init__(self, source: Any) -> None:
+        self._source = source
+        self.sensor_info = source.sensor_info
+
+    def __iter__(self) -> Iterator[Any]:
+        it = iter(self._source)
+        yield next(it)
+        raise RuntimeError("ERROR: simulated read failure at packet 42\nsecond line")
+
+
+@pytest.mark.parametrize(("name", "meta"), [
+    ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json"),
+    ("OS-0-128_v3.0.1_1024x10_20241017_141645.osf", None),
+])
+def test_ouster_sdk_failing_mid_file_is_bad_input_naming_it(name: str, meta: str | None) -> None:
+    require(REC / name)
+    rec = open_recording(REC / name, meta=REC / meta if meta else None)
+    rec._source = _FailsAfterOne(rec._source)  # type: ignore[attr-defined]
+    read = []
+    with pytest.raises(BadInput) as info:
+        for item in rec:
+            read.append(item.index)
+    assert read == [0]
+    assert str(info.value) == (f"ouster-sdk cannot read {name} past its first scan: "
+                               "simulated read failure at packet 42")
