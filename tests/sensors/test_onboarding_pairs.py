@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -25,17 +23,15 @@ from app.fitting.qr import QFitter
 from app.fitting.refit import fit_q
 from app.fitting.transfer import load_rigid_transform, transfer_labels
 from app.formats import read_labels, read_scan, semantic_ids
-from app.main import create_app
 from app.profiles import QModel, SensorProfile
 from app.store import ModelStore
-from tests.api.helpers import TOKEN, make_settings
+from tests.api.helpers import TOKEN
 from tests.conftest import (
     DATA_DIR,
     RELLIS_OS1_LABELS,
     RELLIS_OS1_SCAN,
     RELLIS_VEL2OS1,
     RELLIS_VLP_SCAN,
-    REPO,
     require,
 )
 
@@ -58,17 +54,6 @@ def pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     vel_labels.astype("<u4").tofile(out)
     return {"ref_scan": RELLIS_OS1_SCAN, "ref_labels": RELLIS_OS1_LABELS,
             "new_scan": RELLIS_VLP_SCAN, "new_labels": out}
-
-
-@pytest.fixture
-def store(tmp_path: Path) -> Path:
-    return Path(shutil.copytree(REPO / "model_store", tmp_path / "store"))
-
-
-@pytest.fixture
-def client(store: Path) -> Iterator[TestClient]:
-    with TestClient(create_app(make_settings(store))) as c:
-        yield c
 
 
 def _digest(root: Path) -> str:

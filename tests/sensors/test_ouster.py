@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -22,11 +21,11 @@ from fastapi.testclient import TestClient
 
 from app.cli import main
 from app.errors import InvalidParameter
-from app.main import create_app
 from app.sensors.layout import MIN_BEAM_SEPARATION_DEG
 from app.sensors.ouster import layout_from_metadata
-from tests.api.helpers import TOKEN, make_settings
+from tests.api.helpers import TOKEN
 from tests.conftest import DATA_DIR, REPO, require
+from tests.sensors.conftest import refusal_line
 
 RECORDINGS = DATA_DIR / "ouster-sdk" / "recordings"
 #: Legacy metadata (top-level ``lidar_mode`` and ``data_format``), 128 beams, 1024 columns.
@@ -152,31 +151,26 @@ def test_real_metadata_registers_as_before(name: str) -> None:
     assert max(abs(s) for s in lay.pixel_shift_by_row) < lay.columns
 
 
-def test_http_refuses_a_mode_disagreeing_with_the_columns(tmp_path: Path) -> None:
-    store = Path(shutil.copytree(REPO / "model_store", tmp_path / "store"))
+def test_http_refuses_a_mode_disagreeing_with_the_columns(client: TestClient) -> None:
     doc = _meta()
     bad = copy.deepcopy(doc)
     bad["lidar_mode"] = "2048x10"
     body = {"name": "os1-128-bad", "from": "ouster-os1-64", "ouster_metadata": bad}
-    with TestClient(create_app(make_settings(store))) as client:
-        resp = client.post("/profiles", json=body, headers=AUTH)
-        assert resp.status_code == 422, resp.text
-        assert set(resp.json()) == {"error"} and "2048x10" in resp.json()["error"]
-        assert client.get("/profiles/os1-128-bad").status_code == 404
-        body["ouster_metadata"] = doc
-        assert client.post("/profiles", json=body, headers=AUTH).status_code == 201
+    resp = client.post("/profiles", json=body, headers=AUTH)
+    assert resp.status_code == 422, resp.text
+    assert set(resp.json()) == {"error"} and "2048x10" in resp.json()["error"]
+    assert client.get("/profiles/os1-128-bad").status_code == 404
+    body["ouster_metadata"] = doc
+    assert client.post("/profiles", json=body, headers=AUTH).status_code == 201
 
 
 def test_cli_refuses_a_pixel_shift_beyond_the_frame(
-    capsys: pytest.CaptureFixture[str], tmp_path: Path
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, store: Path
 ) -> None:
-    store = Path(shutil.copytree(REPO / "model_store", tmp_path / "store"))
     doc = _meta()
     doc["data_format"]["pixel_shift_by_row"][0] = 10**9
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(doc))
     code = main(["profiles", "create", "shifted", "--from", "ouster-os1-64",
                  "--ouster-metadata", str(bad), "--store", str(store)])
-    _, err = capsys.readouterr()
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert code == 2 and len(lines) == 1 and "pixel_shift_by_row" in lines[0], err
+    assert "pixel_shift_by_row" in refusal_line(capsys) and code == 2

@@ -9,8 +9,6 @@ real tables (``velodyne-calibration/*.yaml``) keep registering, the same layouts
 from __future__ import annotations
 
 import json
-import shutil
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,11 +19,11 @@ from fastapi.testclient import TestClient
 
 from app.cli import main
 from app.errors import InvalidParameter
-from app.main import create_app
 from app.sensors.layout import MIN_BEAM_SEPARATION_DEG
 from app.sensors.velodyne import layout_from_calibration
-from tests.api.helpers import TOKEN, make_settings
-from tests.conftest import DATA_DIR, REPO, require
+from tests.api.helpers import TOKEN
+from tests.conftest import DATA_DIR, require
+from tests.sensors.conftest import refusal_line
 
 VELODYNE = DATA_DIR / "velodyne-calibration"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -134,17 +132,6 @@ def test_real_tables_register_as_before(name: str) -> None:
 
 # --- through POST /profiles and `lidarseg profiles create` -------------------------------
 
-@pytest.fixture
-def store(tmp_path: Path) -> Path:
-    return Path(shutil.copytree(REPO / "model_store", tmp_path / "store"))
-
-
-@pytest.fixture
-def client(store: Path) -> Iterator[TestClient]:
-    with TestClient(create_app(make_settings(store))) as c:
-        yield c
-
-
 def test_http_refuses_a_bool_elevation(client: TestClient) -> None:
     body = {"name": "bool-beam", "from": "velodyne-vlp32c",
             "velodyne_calibration": _with(0, vert_correction=True)}
@@ -164,9 +151,7 @@ def test_cli_refuses_a_string_num_lasers(capsys: pytest.CaptureFixture[str], sto
     bad.write_text(yaml.safe_dump(doc))
     code = main(["profiles", "create", "str-lasers", "--from", "velodyne-vlp32c",
                  "--velodyne-calibration", str(bad), "--store", str(store)])
-    _, err = capsys.readouterr()
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert code == 2 and len(lines) == 1 and "num_lasers must be an integer" in lines[0], err
+    assert "num_lasers must be an integer" in refusal_line(capsys) and code == 2
     code = main(["profiles", "create", "real-32", "--from", "velodyne-vlp32c",
                  "--velodyne-calibration", str(VELODYNE / "32db.yaml"), "--store", str(store)])
     out, err = capsys.readouterr()
