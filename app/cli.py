@@ -153,6 +153,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.api.protocol import LimitedHttpToolsProtocol
+    from app.logs import uvicorn_log_config
 
     os.environ["LIDARSEG_STORE"] = str(_store(args.store).resolve())
     # The workers share the machine's cores: each sizes its pipeline slots from this.
@@ -168,7 +169,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         port=args.port,
         workers=args.workers,
         log_level=settings.log_level,
+        log_config=uvicorn_log_config(settings.log_level),
         access_log=False,  # the app writes its own structured request log
+        # No WebSocket endpoint: an Upgrade request is served as the plain HTTP request it
+        # also is (as h2c already was). With websockets installed uvicorn handed it to its
+        # WebSocket protocol, which answered a plain-text 403 past this app's limits and log.
+        ws="none",
         # Head size / header count / head timeout / open-connection limits (app/api/protocol.py).
         http=LimitedHttpToolsProtocol,
         # SIGTERM: in-flight requests get this long, then the worker exits (the pipeline

@@ -68,3 +68,23 @@ def module_of(filename: str) -> str:
         if getattr(module, "__file__", None) == filename:
             return name
     return Path(filename).name
+
+
+def uvicorn_log_config(level: str) -> dict[str, Any]:
+    """``uvicorn.run(log_config=...)``: uvicorn's own records (start-up, shutdown, its
+    warnings on refused framing and unsupported upgrades) as the same JSON lines on stderr,
+    instead of its ``INFO:     ...`` text lines between the service's JSON ones. Its access
+    log stays off: the app writes its own request log."""
+    return {
+        "version": 1,
+        "disable_existing_loggers": False,
+        "formatters": {"json": {"()": f"{__name__}.JsonLogFormatter"}},
+        "handlers": {"default": {"class": "logging.StreamHandler", "formatter": "json",
+                                 "stream": "ext://sys.stderr"}},
+        "loggers": {
+            "uvicorn": {"handlers": ["default"], "level": level.upper(), "propagate": False},
+            "uvicorn.error": {"level": level.upper()},
+            "uvicorn.access": {"handlers": [], "propagate": False},
+        },
+    }
+

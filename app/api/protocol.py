@@ -131,6 +131,22 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
             self.transport.write(error_bytes(status, message))
             self.transport.close()
 
+    def _refuse_lingering(self, status: int, message: str) -> None:
+        """Answer ``status``, end our side (FIN) and drop what the peer still sends until it
+        closes or the head timeout passes. Closing at once with a body still arriving makes
+        the kernel answer its bytes with a reset, which destroys the answer before the
+        client reads it (measured: a 320 kB body after the head)."""
+        if self._refused or self.transport is None or self.transport.is_closing():
+            return
+        self._refused = True
+        self._cancel_head_timer()
+        self.transport.write(error_bytes(status, message))
+        if self.transport.can_write_eof():
+            self.transport.write_eof()
+        self._cancel_drain_timer()
+        self._drain_timer = self.loop.call_later(self._limits.head_timeout_s,
+                                                 self.transport.close)
+
     def _arm_head_timer(self) -> None:
         self._cancel_head_timer()
         self._in_head = True
@@ -247,10 +263,33 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
             return
         self._in_head = False
         self._cancel_head_timer()
+        if self._upgrade_with_body():
+            # The parser takes every byte after an Upgrade head as the new protocol's, so the
+            # app would see an empty body (a 1,600-byte scan got "the body is empty").
+            self._refuse_lingering(400, "this server does not switch protocols: send the "
+                                        "request without its Upgrade and Connection: Upgrade "
+                                        "headers")
+            return
         super().on_headers_complete()
         cycle = self.cycle
         if cycle is not None and cycle.waiting_for_100_continue:
             _close_if_answered_before_continue(cycle)
+
+    def _upgrade_with_body(self) -> bool:
+        """The head asks to switch protocols (``Connection: upgrade`` and ``Upgrade``) and
+        announces a body. Without a body the request is served as plain HTTP/1.1 (no
+        WebSocket endpoint here: uvicorn runs with ``ws="none"``)."""
+        names = {n for n, _ in self.headers}
+        connection = b",".join(v.lower() for n, v in self.headers if n == b"connection")
+        if b"upgrade" not in names or b"upgrade" not in connection:
+            return False
+        return b"transfer-encoding" in names or any(
+            n == b"content-length" and v.strip() not in (b"", b"0") for n, v in self.headers)
+
+    def _unsupported_upgrade_warning(self) -> None:
+        # uvicorn's own warning suggests installing a WebSocket library: no operator action
+        # is due, the request is served (or refused above) as plain HTTP/1.1.
+        log.info("ignored an Upgrade header: this server speaks HTTP/1.1 only")
 
     def on_body(self, body: bytes) -> None:
         if self._refused:

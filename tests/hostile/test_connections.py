@@ -195,6 +195,64 @@ def test_malformed_http_gets_a_json_400_and_a_close(limited_server: Server,
     assert httpx.get(limited_server.url + "/healthz").status_code == 200
 
 
+_UPGRADE = (b"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n"
+            b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n")
+
+
+def test_a_websocket_upgrade_is_served_as_plain_http(limited_server: Server) -> None:
+    """uvicorn handed these to its WebSocket protocol: a plain-text 403 on every path, past
+    the app's limits and request log."""
+    s = _connect(limited_server)
+    try:
+        s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + _UPGRADE + b"\r\n")
+        head = _read_status(s)
+    finally:
+        s.close()
+    assert head.startswith(b"HTTP/1.1 200 "), head
+
+
+@pytest.mark.parametrize("points", [100, 20_000])
+def test_an_upgrade_with_a_body_is_a_json_400(limited_server: Server, sim: SimulatedScan,
+                                              points: int) -> None:
+    """The parser takes the bytes after an Upgrade head as the new protocol's: a small scan
+    was segmented as an empty body (400 "the body is empty"), a large one got a reset."""
+    body = kitti_bytes(sim.scan)[: 16 * points]
+    s = _connect(limited_server)
+    try:
+        s.sendall(b"POST /segment?sensor=" + OUSTER.encode() + b" HTTP/1.1\r\nHost: x\r\n"
+                  + b"Content-Type: " + OCTET.encode() + b"\r\n"
+                  + b"Content-Length: %d\r\n" % len(body) + _UPGRADE + b"\r\n")
+        s.sendall(body)
+        answer = _read_until_closed(s)
+    except ConnectionResetError:
+        pytest.fail("the server reset the connection instead of answering")
+    finally:
+        s.close()
+    head, _, text = answer.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 400 "), head
+    assert b"connection: close" in head.lower()
+    assert "does not switch protocols" in json.loads(text)["error"]
+
+
+def test_every_server_log_line_is_json(limited_server: Server) -> None:
+    """uvicorn's own records (start-up, "Invalid HTTP request received.", "Unsupported
+    upgrade request.") were text lines between the JSON ones."""
+    for raw in (b"GET / HTTP/1.1\r\nHost: x\r\nBad Header\r\n\r\n",
+                b"GET /healthz HTTP/1.1\r\nHost: x\r\nUpgrade: h2c\r\nConnection: Upgrade\r\n\r\n"):
+        s = _connect(limited_server)
+        try:
+            s.sendall(raw)
+            _read_status(s)
+        finally:
+            s.close()
+    time.sleep(0.3)
+    lines = [ln for ln in limited_server.log.read_text(errors="replace").splitlines() if ln]
+    assert lines
+    for line in lines:
+        assert isinstance(json.loads(line), dict), line
+    assert any("Invalid HTTP request" in json.loads(ln).get("msg", "") for ln in lines)
+
+
 def _closed_within(s: socket.socket, seconds: float) -> tuple[bytes, float]:
     """Everything the server sends until it closes the connection, and how long that took
     (raises TimeoutError when it is still open after ``seconds``)."""
