@@ -93,7 +93,8 @@ class FusedPlan:
     profile, q: featurise with this profile and Q(r). cfg: features and model settings.
     folds: the held-out parts. ontology: the label files' ids. base_files: a base version's
     files whose mode table is scored on the held-out parts (None: not scored). check: what
-    every scan goes through as it is read (None: its impossible intensities masked only).
+    every scan file goes through as it is read (None, and for uploads, which their receiver
+    checked: its impossible intensities masked only).
     """
 
     profile: SensorProfile
@@ -259,9 +260,10 @@ def load_scan(item: ScanItem, plan: ScanPlan) -> LabelledScan:
     """Read and featurise one item as ``plan`` says (in a worker or here)."""
     seg, _ = _segmenters(plan)
     scan, raw = item.load()
-    if plan.check is not None:
-        # Checked here, one scan at a time as it is read (a fit never holds them all): a scan
-        # of another sensor fails the fit before anything is published.
+    if plan.check is not None and item.scan_path is not None:
+        # A scan file, checked here as it is read (a fit never holds them all): a scan of
+        # another sensor fails the fit before anything is published. An upload in memory was
+        # checked (and masked) when it was received (service.fit_refit, before any work).
         scan = plan.check(scan, plan.profile, f"scan {item.name}")
     else:
         # Intensities no sensor reports never reach a fit (as the service masks them).

@@ -70,7 +70,7 @@ def refit_modes(
     """A new version with the base version's α model and a mode table refitted on ``pairs``
     (uploads) and/or ``items`` (scan files), streamed scan by scan
     (:func:`app.fitting.modes_stream.fit_modes_streaming`); labels in ``ontology``:
-    ``"rellis"`` or ``"semantickitti"``; ``check``: what every scan goes through as it is
+    ``"rellis"`` or ``"semantickitti"``; ``check``: what every scan file goes through as it is
     read (:data:`app.fitting.fused_stream.ScanCheck`); ``base_version``: the number of
     ``base_files``' version, for the report."""
     base = Segmenter.from_files(base_files, version=base_version)
@@ -147,7 +147,7 @@ def refit_fused(
     ``"fused"`` / ``"modes"`` force the choice; the ``min_confidence`` is selected on the same
     parts. ``cfg`` defaults to the base version's fused configuration when it has one.
     ``ontology``: the label files' ids. ``extra``: statistics of scans of other recordings
-    added to every training set (never scored here). ``check``: what every scan goes through
+    added to every training set (never scored here). ``check``: what every scan file goes through
     as it is read (:data:`app.fitting.fused_stream.ScanCheck`). ``base_version``: the number
     of ``base_files``' version, for the report.
     """

@@ -66,8 +66,9 @@ def check_strings(doc: Any, what: str, max_chars: int = MAX_STRING_CHARS) -> Non
         node, path = stack.pop()
         if isinstance(node, dict):
             for key, value in node.items():
-                _check_string(str(key), f"{path}.{key}" if path else str(key), what, max_chars)
-                stack.append((value, f"{path}.{key}" if path else str(key)))
+                at = f"{path}.{key}" if path else str(key)
+                _check_string(str(key), at, what, max_chars)
+                stack.append((value, at))
         elif isinstance(node, list):
             stack.extend((v, f"{path}[{i}]") for i, v in enumerate(node))
         elif isinstance(node, str):
