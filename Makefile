@@ -18,7 +18,10 @@ CONSTRAINTS := constraints.txt
 .PHONY: bootstrap system-deps build-deps apt-packages test-system-deps venv install install-test serve test lint typecheck \
         model-store feature-audit bench bench-fit soak screenshots clean docker-build docker-check lock
 
-# Installs the Debian packages named in $(1) that are missing (root or sudo).
+# Installs the Debian packages named in $(1) that are missing (root or sudo). Another apt run
+# (a fresh machine's unattended upgrades, a second make) holds apt's locks for a while, and
+# `apt-get update` does not wait for its lock (DPkg::Lock::Timeout covers the install only):
+# both steps are retried for up to 10 minutes before the target fails.
 define apt_install
 	@missing=""; for p in $(1); do \
 	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
@@ -26,7 +29,13 @@ define apt_install
 	if [ -n "$$missing" ]; then \
 	  echo "installing Debian packages:$$missing"; \
 	  SUDO=""; [ "$$(id -u)" -ne 0 ] && SUDO=sudo; \
-	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
+	  for attempt in $$(seq 60); do \
+	    $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
+	      -o DPkg::Lock::Timeout=60 --no-install-recommends $$missing && exit 0; \
+	    echo "apt-get failed (attempt $$attempt of 60; another apt run may hold its lock): retrying in 10 s"; \
+	    sleep 10; \
+	  done; \
+	  exit 1; \
 	fi
 endef
 
