@@ -22,6 +22,7 @@ from app import __version__
 from app.api.admission import Admission
 from app.api.errors import install_error_handlers
 from app.api.gate import AdmissionGate
+from app.api.head import HeadAsGetMiddleware
 from app.api.limits import BodyLimitMiddleware
 from app.api.metrics import ObservabilityMiddleware, show_profiles
 from app.api.pipeline import Pipeline, ProcessPipeline, ThreadPipeline, default_slots
@@ -150,6 +151,9 @@ def create_app(
         # Every route refuses a query name it does not take (422), before its own dependencies
         # and before its body is read (app.api.query).
         dependencies=[Depends(refuse_unexpected_query)],
+        # A 404 that names the endpoint instead of a redirect built from the Host header
+        # (app.api.errors.not_found_message).
+        redirect_slashes=False,
     )
     app.state.settings = settings
     app.state.service = None
@@ -162,6 +166,7 @@ def create_app(
     app.mount("/static", viewer.static_files(), name="static")
     # Added last = outermost: the request log and metrics also see the body-limit 413s and
     # the admission gate's 503s (a refused scan never reaches the router).
+    app.add_middleware(HeadAsGetMiddleware)
     app.add_middleware(AdmissionGate, state=app.state)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(ObservabilityMiddleware)

@@ -97,7 +97,33 @@ def allowed_methods(request: Request) -> list[str]:
         match, _ = route.matches(dict(request.scope))
         if match != Match.NONE:
             found.update(methods)
+    if "GET" in found:
+        found.add("HEAD")  # app.api.head answers it with the GET route
     return sorted(found)
+
+
+def _path_served(request: Request, path: str) -> bool:
+    """Whether some route of the app (with methods) matches ``path``."""
+    scope = {**request.scope, "path": path}
+    for route in _flat_routes(request.app.router.routes):
+        if getattr(route, "methods", None) and route.matches(scope)[0] != Match.NONE:
+            return True
+    return False
+
+
+def not_found_message(request: Request) -> str:
+    """The 404 sentence; a path that differs from an endpoint by trailing slashes names it.
+
+    The app does not redirect ``/healthz/`` to ``/healthz`` (Starlette's default builds the
+    redirect from the request's ``Host`` header, so any client could make the service send a
+    browser to a host of its choosing); it says where the endpoint is instead.
+    """
+    path = request.url.path
+    stripped = path.rstrip("/")
+    if stripped and stripped != path and _path_served(request, stripped):
+        return (f"no endpoint at {path[:100]!r}; did you mean {stripped[:100]!r}? "
+                "see /docs for the API")
+    return f"no endpoint at {path[:100]!r}; see /docs for the API"
 
 
 async def _domain_error(request: Request, exc: Exception) -> JSONResponse:
@@ -134,7 +160,7 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     count_error(f"http_{exc.status_code}")
     headers = dict(exc.headers or {})
     if exc.status_code == 404:
-        message = f"no endpoint at {request.url.path[:100]!r}; see /docs for the API"
+        message = not_found_message(request)
     elif exc.status_code == 405:
         # No route with methods here (e.g. a 405 from the static files mount): keep its own.
         allowed = ", ".join(allowed_methods(request)) or headers.get("Allow", "")

@@ -104,9 +104,11 @@ def test_an_overload_refusal_is_not_logged_as_an_error(
 
 def _served(client: TestClient) -> dict[str, set[str]]:
     """Path template -> methods, from the app's own OpenAPI document (independent of the
-    route matching under test)."""
+    route matching under test); every GET also serves HEAD (app.api.head)."""
     paths = client.app.openapi()["paths"]  # type: ignore[attr-defined]
-    return {path: {m.upper() for m in ops} for path, ops in paths.items()}
+    served = {path: {m.upper() for m in ops} for path, ops in paths.items()}
+    return {path: methods | ({"HEAD"} if "GET" in methods else set())
+            for path, methods in served.items()}
 
 
 def _concrete(template: str) -> str:
@@ -127,8 +129,8 @@ def test_405_on_profiles_lists_get_and_post(client: TestClient, method: str) -> 
     """Starlette names only the first route whose path matched: it said "allowed: GET"."""
     resp = client.request(method, "/profiles")
     msg = assert_error(resp, 405)
-    assert set(resp.headers["Allow"].split(", ")) == {"GET", "POST"}
-    assert msg == f"method {method} is not allowed here; allowed: GET, POST"
+    assert set(resp.headers["Allow"].split(", ")) == {"GET", "HEAD", "POST"}
+    assert msg == f"method {method} is not allowed here; allowed: GET, HEAD, POST"
 
 
 def test_405_allow_is_every_method_served_at_the_path(client: TestClient) -> None:
@@ -136,7 +138,7 @@ def test_405_allow_is_every_method_served_at_the_path(client: TestClient) -> Non
     paths = sorted({_concrete(t) for t in served})
     assert {"/profiles", "/profiles/x1", "/profiles/x1/activate", "/segment"} <= set(paths)
     assert any(p.startswith("/calibrate/") for p in paths)
-    assert _expected_allow(served, "/profiles") == {"GET", "POST"}
+    assert _expected_allow(served, "/profiles") == {"GET", "HEAD", "POST"}
     for path in paths:
         expected = _expected_allow(served, path)
         method = next(m for m in ("PUT", "DELETE", "PATCH", "POST", "GET") if m not in expected)
@@ -145,3 +147,37 @@ def test_405_allow_is_every_method_served_at_the_path(client: TestClient) -> Non
         assert set(resp.headers["Allow"].split(", ")) == expected, path
         allowed = resp.json()["error"].split("; allowed: ")[1]
         assert set(allowed.split(", ")) == expected, path
+
+
+def test_head_is_the_get_without_its_body(client: TestClient) -> None:
+    """Every GET endpoint answers HEAD (curl -I, uptime checkers): it was a 405."""
+    gets = [t for t, methods in _served(client).items() if "GET" in methods and "{" not in t]
+    assert {"/healthz", "/readyz", "/metrics", "/profiles"} <= set(gets)
+    for path in gets:
+        got, head = client.get(path), client.head(path)
+        assert head.status_code == got.status_code, path
+        assert head.content == b"", path
+        assert head.headers["content-type"] == got.headers["content-type"], path
+        if path != "/metrics":  # its counters move between the two requests
+            assert head.headers["content-length"] == got.headers["content-length"], path
+
+
+def test_head_where_no_get_is_served_is_a_405(client: TestClient) -> None:
+    resp = client.head("/segment")
+    assert resp.status_code == 405 and resp.content == b""
+    assert resp.headers["Allow"] == "POST"
+
+
+@pytest.mark.parametrize("path", ["/healthz/", "/profiles//", "/readyz/"])
+def test_a_trailing_slash_is_a_404_naming_the_endpoint(client: TestClient, path: str) -> None:
+    """Starlette redirected to the same path on the request's Host: any client could make
+    the service send a browser to a host of its choosing."""
+    resp = client.get(path, headers={"Host": "evil.example"}, follow_redirects=False)
+    msg = assert_error(resp, 404)
+    assert "location" not in resp.headers
+    assert f"did you mean {path.rstrip('/')!r}?" in msg
+
+
+def test_an_unknown_path_with_a_slash_names_no_endpoint(client: TestClient) -> None:
+    msg = assert_error(client.get("/no/such/"), 404)
+    assert "did you mean" not in msg

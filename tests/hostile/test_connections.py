@@ -195,6 +195,23 @@ def test_malformed_http_gets_a_json_400_and_a_close(limited_server: Server,
     assert httpx.get(limited_server.url + "/healthz").status_code == 200
 
 
+def test_head_then_get_on_one_connection(limited_server: Server) -> None:
+    """A HEAD answer carries the GET's Content-Length and no body bytes, so the next answer
+    on the kept-alive connection starts where the client expects it."""
+    s = _connect(limited_server)
+    try:
+        s.sendall(b"HEAD /healthz HTTP/1.1\r\nHost: x\r\n\r\n"
+                  b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        answer = _read_until_closed(s)
+    finally:
+        s.close()
+    head1, _, rest = answer.partition(b"\r\n\r\n")
+    assert head1.startswith(b"HTTP/1.1 200 ") and b"content-length: 15" in head1.lower()
+    head2, _, body2 = rest.partition(b"\r\n\r\n")
+    assert head2.startswith(b"HTTP/1.1 200 "), rest[:200]
+    assert json.loads(body2) == {"status": "ok"}
+
+
 _UPGRADE = (b"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n"
             b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n")
 
