@@ -300,6 +300,19 @@ def test_an_early_answer_to_expect_100_continue_closes_the_connection(
     assert b"connection: close" in answer.lower()
 
 
+def test_an_unknown_sensor_is_a_404_before_the_body(limited_server: Server) -> None:
+    """The route looked the profile up in the slot, after the upload: the client was asked
+    for its 1 MB (100 Continue) only to be told the name was wrong."""
+    s = _connect(limited_server)
+    try:
+        s.sendall(_head("/segment?sensor=no-such-lidar", 1_000_000, b"Expect: 100-continue"))
+        answer, _ = _closed_within(s, 5.0)
+    finally:
+        s.close()
+    assert answer.startswith(b"HTTP/1.1 404 ") and b"100 Continue" not in answer
+    assert b"no-such-lidar" in answer and b"connection: close" in answer.lower()
+
+
 def test_expect_100_continue_gets_its_continue_and_its_answer(limited_server: Server,
                                                                sim: SimulatedScan) -> None:
     body = kitti_bytes(sim.scan)

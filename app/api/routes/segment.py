@@ -161,6 +161,10 @@ async def segment(
     pipeline: Pipeline | None = getattr(request.app.state, "pipeline", None)
     if admission is None or pipeline is None:
         raise NotReady("the service is still starting; retry in a moment")
+    if sensor is not None:
+        # An unknown profile is a 404 before the upload (a client sending Expect:
+        # 100-continue is never asked for it); the slot looks the profile up again.
+        service.registry.get(sensor)
     try:
         # Refused before the body is read (uvicorn discards the unread rest and keeps the
         # connection): an overloaded worker spends no memory on the scans it turns away.
