@@ -39,6 +39,9 @@ class RecordedScan:
     row-major). shape: (H, W) of an Ouster frame or an organised PointCloud2, else None.
     stamp_ns: the scan's time (nanoseconds) when the recording has one, else None.
     fields: extra per-point fields to carry into a written bag (e.g. ``ring``).
+    columns: (columns that arrived, columns of a whole frame) of an Ouster frame, else None.
+    A recording cut mid-rotation (its first or last frame, a truncated pcap) has frames with
+    columns missing; their pixels hold no return and are labelled 0.
     """
 
     index: int
@@ -47,6 +50,12 @@ class RecordedScan:
     stamp_ns: int | None = None
     frame_id: str = "lidar"
     fields: dict[str, Any] = field(default_factory=dict)
+    columns: tuple[int, int] | None = None
+
+    @property
+    def complete(self) -> bool:
+        """Whether every column of the frame arrived (always True without column data)."""
+        return self.columns is None or self.columns[0] == self.columns[1]
 
 
 class Recording(Protocol):

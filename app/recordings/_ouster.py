@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
+
 from app.errors import BadInput, InvalidParameter
 from app.recordings import RecordedScan, next_read, reader_error
 from app.sensors.layout import BeamLayout
@@ -67,5 +69,12 @@ class OusterFrames:
                 stamp = int(ts[ts > 0].min()) if (ts > 0).any() else None
             except Exception:
                 stamp = None
-            yield RecordedScan(n, self.converter(frame), (h, w), stamp, "os_lidar")
+            yield RecordedScan(n, self.converter(frame), (h, w), stamp, "os_lidar",
+                               columns=(_columns_arrived(frame), w))
             n += 1
+
+
+def _columns_arrived(frame: Any) -> int:
+    """How many columns of an ouster-sdk frame arrived (bit 0 of its column status: the
+    column's packet was received and valid)."""
+    return int(np.count_nonzero(np.asarray(frame.status) & 1))

@@ -150,6 +150,7 @@ def segment_recording(args: argparse.Namespace) -> int:
         totals: dict[str, int] = {}
         used: dict[str, int] = {}
         shapes: set[tuple[int, int] | None] = set()
+        incomplete: list[dict[str, int]] = []
         n_scans = points = 0
         t0 = time.perf_counter()
         for item in rec:
@@ -162,12 +163,15 @@ def segment_recording(args: argparse.Namespace) -> int:
                 totals[str(int(i))] = totals.get(str(int(i)), 0) + int(c)
             used[profile] = used.get(profile, 0) + 1
             shapes.add(item.shape)
+            if not item.complete and item.columns is not None:
+                incomplete.append({"index": item.index, "columns": item.columns[0],
+                                   "of": item.columns[1]})
             n_scans += 1
             points += labels.size
             bar.update(1)
         bar.close()
         if n_scans == 0:
-            raise BadInput(f"{path.name} holds no complete scan")
+            raise BadInput(f"{path.name} holds no scan")
         elapsed = time.perf_counter() - t0
         summary = {
             "recording": str(path), "kind": rec.kind, "topic": rec.topic,
@@ -180,6 +184,8 @@ def segment_recording(args: argparse.Namespace) -> int:
             "shape": [list(s) if s else None for s in sorted(shapes, key=str)],
             "labels": str(out), "bag": str(args.write_bag) if args.write_bag else None,
             "seconds": round(elapsed, 3),
+            # Frames with columns missing (labelled, their missing pixels 0): not whole scans.
+            "incomplete_scans": incomplete,
             SUMMARY_COUNTS_KEY: dict(sorted(totals.items(), key=lambda kv: int(kv[0]))),
         }
         print(json.dumps(summary))

@@ -176,6 +176,48 @@ def test_an_out_that_cannot_be_a_folder_is_exit_2_before_any_scan(
     assert code == 2 and len(lines) == 1 and lines[0].startswith(f"lidarseg: error: --out {target}")
 
 
+def _segment_new_sensor(capsys: pytest.CaptureFixture[str], store: Path, out_dir: Path,
+                        recording: Path, meta: Path | None) -> dict[str, Any]:
+    """``profiles create`` from the recording's metadata, then ``segment`` it: the summary."""
+    code, _, err = _run(capsys, "profiles", "create", "new-sensor", "--from", "ouster-os1-64",
+                        "--ouster-metadata", str(meta or recording), "--store", str(store))
+    assert code == 0, err
+    args = ["segment", str(recording), "--out", str(out_dir), "--store", str(store)]
+    code, out, err = _run(capsys, *args, *(["--meta", str(meta)] if meta else []))
+    assert code == 0, err
+    summary: dict[str, Any] = json.loads(out)
+    return summary
+
+
+def test_a_frame_cut_mid_rotation_is_reported(capsys: pytest.CaptureFixture[str],
+                                              store: Path, tmp_path: Path) -> None:
+    """The real OSF starts mid-rotation: its first frame has 384 of its 1,024 columns. It was
+    summarised as a whole scan; now it is listed, and its missing columns are labelled 0."""
+    osf = REC / "OS-0-128_v3.0.1_1024x10_20241017_141645.osf"
+    require(osf)
+    summary = _segment_new_sensor(capsys, store, tmp_path / "labels", osf, None)
+    assert summary["scans"] == 3
+    assert summary["incomplete_scans"] == [{"index": 0, "columns": 384, "of": 1024}]
+    labels = np.fromfile(tmp_path / "labels" / "000000.label", dtype="<u4").reshape(128, 1024)
+    arrived = np.flatnonzero(labels.any(axis=0))
+    assert 0 < arrived.size <= 384  # labels only in the columns that arrived
+
+
+def test_a_truncated_pcap_reports_its_last_frame(capsys: pytest.CaptureFixture[str],
+                                                 store: Path, tmp_path: Path) -> None:
+    """A pcap cut mid-frame (a capture stopped, a copy cut short) ends in a partial frame."""
+    name, meta = "OS-1-32-G_v2.1.1_1024x10.pcap", REC / "OS-1-32-G_v2.1.1_1024x10.json"
+    require(REC / name)
+    cut = tmp_path / "cut.pcap"
+    cut.write_bytes((REC / name).read_bytes()[:200_000])  # about half of its one frame
+    whole = _segment_new_sensor(capsys, store, tmp_path / "whole", REC / name, meta)
+    assert whole["incomplete_scans"] == []
+    shutil.rmtree(store / "new-sensor")
+    summary = _segment_new_sensor(capsys, store, tmp_path / "labels", cut, meta)
+    [partial] = summary["incomplete_scans"]
+    assert partial["index"] == 0 and partial["of"] == 1024 and 0 < partial["columns"] < 1024
+
+
 def _pointcloud_bag(path: Path, scans: list[Scan]) -> None:
     """A PointCloud2 bag written with rosbags (labels 0: only the points matter here)."""
     with PointCloudBagWriter(path, topic="/velodyne_points") as w:
