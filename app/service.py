@@ -30,7 +30,13 @@ from app.fitting.profile_fit import FittedVersion
 from app.fitting.refit import refit_fused, refit_modes, refit_q
 from app.fitting.scans import ScanItem
 from app.formats._common import quoted
-from app.pipeline.routing import RoutingDecision, check_explicit, route
+from app.pipeline.routing import (
+    FIT_ADVICE,
+    SEGMENT_ADVICE,
+    RoutingDecision,
+    check_explicit,
+    route,
+)
 from app.pipeline.segmenter import (
     MODES_FILE,
     PROFILE_FILE,
@@ -91,7 +97,7 @@ class RefitBases:
 
 def checked_scan(
     scan: Scan, name: str, profile: SensorProfile, *, intensity_scale: float | None = None,
-    raw: IntensityEvidence | None = None,
+    raw: IntensityEvidence | None = None, advice: str = SEGMENT_ADVICE,
 ) -> tuple[Scan, RoutingDecision]:
     """``scan`` with the intensities no sensor of ``profile`` can return masked, and the
     decision for ``sensor=name``; NoMatchingProfile when the scan contradicts the profile's beam
@@ -101,7 +107,7 @@ def checked_scan(
     raw = intensity_evidence(scan.intensity) if raw is None else raw
     masked = mask_impossible_intensity(scan, intensity_limit(profile, intensity_scale), raw)
     decision = check_explicit(masked, name, profile, intensity_scale=intensity_scale,
-                              evidence=raw if masked is scan else None)
+                              evidence=raw if masked is scan else None, advice=advice)
     return masked, decision
 
 
@@ -111,7 +117,7 @@ def checked_fit_scan(scan: Scan, profile: SensorProfile, what: str) -> Scan:
     scan) when it contradicts the profile it is to calibrate: a version fitted from another
     sensor's scan is published for good (an OS1-64 scan sent as a VLP-32C's gave Q = 65535)."""
     try:
-        return checked_scan(scan, profile.name, profile)[0]
+        return checked_scan(scan, profile.name, profile, advice=FIT_ADVICE)[0]
     except NoMatchingProfile as exc:
         raise NoMatchingProfile(f"{what} is not a scan of {profile.name}: {exc}",
                                 exc.candidates) from exc

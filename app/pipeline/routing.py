@@ -229,14 +229,20 @@ def route(
     )
 
 
+#: What to do about a scan that contradicts the profile it was sent to: segmenting it.
+SEGMENT_ADVICE = f"omit sensor= to route it, or {REGISTER_HINT}"
+#: The same for a scan a fit of the profile is to use: a fit needs its own sensor's scans.
+FIT_ADVICE = f"fit it into its own sensor's profile, or {REGISTER_HINT}"
+
+
 def check_explicit(
     scan: Scan, name: str, profile: SensorProfile, *, intensity_scale: float | None = None,
-    evidence: IntensityEvidence | None = None,
+    evidence: IntensityEvidence | None = None, advice: str = SEGMENT_ADVICE,
 ) -> RoutingDecision:
     """The decision for ``sensor=name`` (``evidence`` as in :func:`route`); NoMatchingProfile
     (an InvalidParameter, 422) when the scan contradicts it: its message says what was seen
-    and expected, its one candidate (the named profile) carries every mismatch with the
-    numbers.
+    and expected, then ``advice``; its one candidate (the named profile) carries every
+    mismatch with the numbers.
 
     A contradiction is a measured structure that does not match the profile's layout (another
     beam count, other beam elevations) or intensity values outside its units (not checked when
@@ -264,7 +270,7 @@ def check_explicit(
     if problems:
         expects, detail = problems[0]
         seen = structure.describe()
-        tail = f"omit sensor= to route it, or {REGISTER_HINT}"
+        tail = advice
         raise NoMatchingProfile(
             _fit(f"the scan is {seen}, but profile {name!r} expects {expects} ({detail}); "
                  f"{tail}",

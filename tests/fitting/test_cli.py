@@ -81,6 +81,8 @@ def test_a_fit_refuses_a_scan_of_another_sensor_and_publishes_nothing(
                  "--no-cache"]) == 2
     err = _one_error_line(capsys)
     assert f"is not a scan of {VELODYNE}: the scan is an organised 64 x " in err
+    # A fit's advice, not /segment's ("omit sensor= to route it": a fit needs its profile).
+    assert "fit it into its own sensor's profile" in err and "omit sensor" not in err
     assert "nothing was published" in err
     assert _versions(store) == before
 

@@ -106,6 +106,7 @@ def test_a_scan_of_another_sensor_is_refused_before_anything_is_published(
                    headers=ADMIN, timeout=300)
     assert r.status_code == 422, r.text
     assert r.json()["error"].startswith(f"set 1, the scan is not a scan of {VELODYNE}: ")
+    assert "omit sensor" not in r.json()["error"]  # a refit needs its profile
     assert r.json()["candidates"]
     assert _versions(refit_server, VELODYNE) == before
 
