@@ -56,7 +56,7 @@ def log_warning(message: Warning | str, category: type[Warning], filename: str, 
     """A Python warning as a ``lidarseg.warnings`` log line (the ``warnings.showwarning``
     hook): hostile input makes numpy warn (an overflowing cast, NaN into an integer), and the
     default hook would print the installation's absolute path and source line to stderr
-    outside the JSON log. The line names the module instead: ``app.formats.pcd:270``."""
+    outside the JSON log. The line names the module instead, as ``app.formats.pcd:<line>``."""
     logging.getLogger("lidarseg.warnings").warning(
         "%s: %s (%s:%d)", category.__name__, message, module_of(filename), lineno)
 

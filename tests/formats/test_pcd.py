@@ -81,6 +81,28 @@ def test_ascii_non_finite_values_survive() -> None:
     assert scan.intensity[2] == -np.inf
 
 
+def _reblank(data: bytes, style: str) -> bytes:
+    """The ascii rows of ``data`` re-separated as other writers do (PCL reads them all)."""
+    rows = [line.split(b" ") for line in data.splitlines()]
+    if style == "tabs":
+        return b"".join(b"\t".join(r) + b"\n" for r in rows)
+    if style == "aligned":  # fixed-width columns, as a spreadsheet export
+        return b"".join(b" ".join(v.rjust(16) for v in r) + b"\n" for r in rows)
+    return b"".join(b" ".join(r) + b" \r\n" for r in rows)  # a blank before CRLF
+
+
+@pytest.mark.parametrize("style", ["tabs", "aligned", "trailing-blank-crlf"])
+def test_ascii_with_other_blanks_between_values(style: str) -> None:
+    """pypcd4 splits at single spaces only, so tab-separated or aligned columns were a 400
+    (numpy's "the dtype passed requires 4 columns but 1 were found")."""
+    points = xyzi(40)
+    body = pypcd4_bytes(points, Encoding.ASCII)
+    head, sep, data = body.partition(b"DATA ascii\n")
+    scan = decode_scan(head + sep + _reblank(data, style), PCD)
+    np.testing.assert_array_equal(scan.xyz, points[:, :3])
+    np.testing.assert_array_equal(scan.intensity, points[:, 3])
+
+
 def test_compressed_round_trip_of_non_finite_bits() -> None:
     scan = make_scan(200)
     points = np.column_stack([scan.xyz, scan.intensity])
