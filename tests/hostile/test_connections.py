@@ -286,16 +286,22 @@ def _head(path: str, length: int, *extra: bytes) -> bytes:
                          b"Content-Length: %d" % length, *extra, b"", b""])
 
 
+def _early_answer(server: Server, path: str) -> bytes:
+    """What the server sends to a 1 MB POST head with ``Expect: 100-continue`` and no body,
+    until it closes the connection (TimeoutError when it is still open after 5 s)."""
+    s = _connect(server)
+    try:
+        s.sendall(_head(path, 1_000_000, b"Expect: 100-continue"))
+        return _closed_within(s, 5.0)[0]
+    finally:
+        s.close()
+
+
 def test_an_early_answer_to_expect_100_continue_closes_the_connection(
         limited_server: Server) -> None:
     """A 401 before the body was asked for: the client (as curl does) never sends its body.
     Before, the connection stayed open with the parser waiting for 1 MB that never came."""
-    s = _connect(limited_server)
-    try:
-        s.sendall(_head("/calibrate/modes?sensor=x", 1_000_000, b"Expect: 100-continue"))
-        answer, _ = _closed_within(s, 5.0)
-    finally:
-        s.close()
+    answer = _early_answer(limited_server, "/calibrate/modes?sensor=x")
     assert answer.startswith(b"HTTP/1.1 401 ") and b"100 Continue" not in answer
     assert b"connection: close" in answer.lower()
 
@@ -303,12 +309,7 @@ def test_an_early_answer_to_expect_100_continue_closes_the_connection(
 def test_an_unknown_sensor_is_a_404_before_the_body(limited_server: Server) -> None:
     """The route looked the profile up in the slot, after the upload: the client was asked
     for its 1 MB (100 Continue) only to be told the name was wrong."""
-    s = _connect(limited_server)
-    try:
-        s.sendall(_head("/segment?sensor=no-such-lidar", 1_000_000, b"Expect: 100-continue"))
-        answer, _ = _closed_within(s, 5.0)
-    finally:
-        s.close()
+    answer = _early_answer(limited_server, "/segment?sensor=no-such-lidar")
     assert answer.startswith(b"HTTP/1.1 404 ") and b"100 Continue" not in answer
     assert b"no-such-lidar" in answer and b"connection: close" in answer.lower()
 
