@@ -40,7 +40,6 @@ from app.pipeline.features import (
     check_feature_names,
     compute_features,
 )
-from app.pipeline.geometry import StaggerCache
 from app.pipeline.kernels import features as kern
 from app.pipeline.scratch import scratch
 from app.scan import Grid
@@ -257,7 +256,6 @@ class FusedClassifier:
         self.params = params
         self.class_ids = tuple(int(c) for c in class_ids)
         self.smoothing = smoothing
-        self.stagger = StaggerCache()
 
     @classmethod
     def from_model(
@@ -269,8 +267,7 @@ class FusedClassifier:
 
     def features(self, xyz: F32, physics: Physics, grid: Grid | None) -> PointFeatures:
         """The scan's feature matrix (see :func:`app.pipeline.features.compute_features`)."""
-        return compute_features(xyz, physics, grid, self.params, self.names,
-                                stagger=self.stagger)
+        return compute_features(xyz, physics, grid, self.params, self.names)
 
     def predict(
         self, xyz: F32, physics: Physics, grid: Grid | None, *,

@@ -31,9 +31,9 @@ from app.pipeline.classify import ModeClassifier, ModeTable
 from app.pipeline.fused import FusedClassifier, FusedModel
 from app.pipeline.geometry import (
     ORDER_MAX_SHARED_FRACTION,
-    StaggerCache,
     estimate_normals,
     grid_is_plausible,
+    grid_shifts,
     prepare_points,
     take_rows,
 )
@@ -176,8 +176,6 @@ class Segmenter:
         self.q = q
         self.version = version
         self.fused = fused
-        # One destagger cache per sensor profile, shared by the normals and the fused features.
-        self.stagger = fused.stagger if fused is not None else StaggerCache()
         self.alpha_max_rad = float(np.deg2rad(profile.alpha_max_deg))
         layout = layout_of(profile.name, profile.layout)
         #: Lasers a laser-major point order must show (None: the profile recovers no rings).
@@ -255,7 +253,9 @@ class Segmenter:
         clock.lap("prepare")
 
         # Invalid points' coordinates (NaN, 1e30, ...) are never read by the estimators.
-        shifts = None if scan.grid is None else self.stagger.get(scan.grid, scan.xyz, valid)
+        # Measured on every scan, then shared by the normals and the fused features: what a
+        # request gets depends on that request alone (geometry.stagger).
+        shifts = None if scan.grid is None else grid_shifts(scan.grid, scan.xyz, valid)
         ring, from_order = self._rings(scan)
         if from_order:
             clock.lap("rings")

@@ -34,7 +34,7 @@ from app.pipeline.features import (
 from app.pipeline.features import compute as FC
 from app.pipeline.features import neighbourhoods as FN
 from app.pipeline.fused import SmoothingParams, best_class, smooth_labels
-from app.pipeline.geometry import StaggerCache
+from app.pipeline.geometry import grid_shifts
 from app.pipeline.segmenter import ScanFeatures, Segmenter
 from app.profiles import builtin_profiles
 from app.scan import Grid, Scan
@@ -201,7 +201,7 @@ def ref_neighbourhood(
     phase: int,
 ) -> Any:
     if grid is not None:
-        shifts = StaggerCache().get(grid, xyz, valid)
+        shifts = grid_shifts(grid, xyz, valid)
         return RefImage(grid, rng, valid, params, shifts, phase)
     if params.unorganised == "projection":
         return RefProjected(xyz, rng, valid, params, phase)

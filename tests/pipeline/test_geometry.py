@@ -9,12 +9,12 @@ import pytest
 
 from app.errors import BadInput, InvalidParameter
 from app.pipeline.geometry import (
-    StaggerCache,
     beam_directions,
     cos_incidence,
     estimate_normals,
     geometric_alpha,
     grid_is_plausible,
+    grid_shifts,
     organised_normals,
     projected_normals,
     ranges,
@@ -23,7 +23,6 @@ from app.pipeline.geometry import (
     take_rows,
     unorganised_normals,
 )
-from app.pipeline.geometry import stagger as stagger_module
 from app.pipeline.geometry.organised import _smallest_eigenvector
 from app.profiles import NormalParams
 from app.scan import Grid, Scan
@@ -705,29 +704,20 @@ def test_other_grid_sizes(rows: int, cols: int, elevation: tuple[float, float]) 
     assert np.median(angle_deg(n, truth)[ok]) < 0.3  # measured 0.03-0.11°
 
 
-def test_stagger_is_measured_once_and_rechecked(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_stagger_is_measured_on_each_scan() -> None:
+    """Two sensors' staggers on one grid: each scan gets its own (no shifts kept between
+    scans, so no scan can change another's, see test_segmenter)."""
     stagger = np.tile([-1.0, 0.0, 1.0, 0.5], 16)  # degrees per beam, like an OS1-64
     a = simulate(default_scene(), cols=1024, gain=OUSTER_LIKE_GAIN, beam_azimuth_deg=stagger)
     b = simulate(default_scene(), cols=1024, gain=OUSTER_LIKE_GAIN,
                  beam_azimuth_deg=-2 * stagger)
-    calls = []
-    real = stagger_module.stagger_shifts
-
-    def counting(*args: object) -> np.ndarray:
-        calls.append(1)
-        return real(*args)  # type: ignore[arg-type]
-
-    # StaggerCache looks stagger_shifts up in its own module
-    monkeypatch.setattr(stagger_module, "stagger_shifts", counting)
-    cache = StaggerCache()
     grid = Grid(64, 1024, "column-major")
     va = np.linalg.norm(a.scan.xyz, axis=1) > 0
-    s1 = cache.get(grid, a.scan.xyz, va)
-    s2 = cache.get(grid, a.scan.xyz, va)
-    assert len(calls) == 1 and s2 is s1
+    s1 = grid_shifts(grid, a.scan.xyz, va)
     # a 2° spread of beam azimuths at 0.35° per column: shifts 5.7 columns apart, period 4
     np.testing.assert_array_equal(s1, np.tile(s1[:4], 16))
     assert abs(abs(int(s1[2]) - int(s1[0])) - 2.0 / (360 / 1024)) <= 1
     vb = np.linalg.norm(b.scan.xyz, axis=1) > 0
-    s3 = cache.get(grid, b.scan.xyz, vb)
-    assert len(calls) == 2 and not np.array_equal(s3, s1)
+    s3 = grid_shifts(grid, b.scan.xyz, vb)
+    assert not np.array_equal(s3, s1)
+    np.testing.assert_array_equal(grid_shifts(grid, a.scan.xyz, va), s1)

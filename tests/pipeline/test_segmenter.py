@@ -223,3 +223,30 @@ def test_the_velodyne_ego_box_silences_only_what_the_ouster_ground_truth_calls_v
     inside[box.contains(vel, rng)] = True
     assert inside.sum() == 8860 and not carried[inside].any()
     assert int(((carried != 0) & ~inside & (rng < 3.0)).sum()) == 51
+
+
+@pytest.mark.data
+def test_a_scan_never_changes_the_labels_of_the_next() -> None:
+    """A segmenter kept the destagger shifts of one scan for the next ones of its grid and
+    only re-checked them loosely: a scan with 19 of its 64 beams rolled one column (an
+    audit's crafted request, or a damaged frame) left shifts one column off, every clean
+    scan after it passed the re-check, and 1,555 labels of the RELLIS scan changed (2,010
+    through the audit's request) until the server restarted. Labels depend on the request
+    alone."""
+    require(RELLIS_OS1_SCAN)
+    store = ModelStore(REPO / "model_store")
+    version = store.active_version("ouster-os1-64")
+    if version is None:
+        pytest.skip("the repository model store is not built (make model-store)")
+    files = store.verify("ouster-os1-64", version)
+    rows = np.fromfile(RELLIS_OS1_SCAN, "<f4").reshape(-1, 4)
+    clean = Scan(rows[:, :3], rows[:, 3])
+    img = rows.reshape(2048, 64, 4).copy()  # [column, beam]
+    for beam in np.random.default_rng(0).choice(64, 19, replace=False):
+        img[:, beam] = np.roll(img[:, beam], 1, axis=0)
+    rolled = Scan(img.reshape(-1, 4)[:, :3], img.reshape(-1, 4)[:, 3])
+    alone = Segmenter.from_files(files, version=version).segment(clean).labels
+    seg = Segmenter.from_files(files, version=version)
+    seg.segment(rolled)
+    after = seg.segment(clean).labels
+    assert int((after != alone).sum()) == 0

@@ -24,7 +24,6 @@ from app.pipeline.features.catalogue import (
     check_feature_names,
 )
 from app.pipeline.features.neighbourhoods import Neighbourhood, make_neighbourhood
-from app.pipeline.geometry import StaggerCache
 from app.pipeline.kernels import as_u8
 from app.pipeline.kernels import features as kern
 from app.pipeline.scratch import Scratch, scratch
@@ -147,7 +146,6 @@ def compute_features(
     params: FeatureParams = FeatureParams(),
     names: Sequence[str] = DEFAULT_FEATURES,
     *,
-    stagger: StaggerCache | None = None,
     phase: int = 0,
 ) -> PointFeatures:
     """The feature matrix of a scan: one row per (inner) cell holding a valid point.
@@ -160,7 +158,6 @@ def compute_features(
             an unorganised scan's projection).
         grid: the range-image layout of an organised scan, else None.
         params: feature parameters. names: the catalogue features to compute, in column order.
-        stagger: destagger shift cache shared between scans (organised scans).
         phase: column grouping of an organised scan (0 when serving; the fit also trains on
             the other groupings, see :func:`phases`).
     Returns:
@@ -187,7 +184,7 @@ def compute_features(
 
     with np.errstate(invalid="ignore"):
         valid = physics.valid & np.isfinite(physics.intensity)
-    nbh = make_neighbourhood(x, physics.rng, valid, grid, params, stagger, phase,
+    nbh = make_neighbourhood(x, physics.rng, valid, grid, params, phase,
                              getattr(physics, "shifts", None), getattr(physics, "ring", None))
     rows, rid = nbh.row_maps()
     pts = nbh.cells[rows]

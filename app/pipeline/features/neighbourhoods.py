@@ -38,7 +38,7 @@ import numpy.typing as npt
 
 from app.errors import BadInput, InvalidParameter
 from app.pipeline.features.catalogue import FeatureParams
-from app.pipeline.geometry import StaggerCache, ring_ranks
+from app.pipeline.geometry import grid_shifts, ring_ranks
 from app.pipeline.kernels import as_u8
 from app.pipeline.kernels import features as kern
 from app.pipeline.scratch import scratch
@@ -174,7 +174,7 @@ class ImageNeighbourhood:
     Args:
         grid: the scan's layout. rng: (N,) float32 metres, 0 (or anything) where not valid.
         valid: (N,) bool usable returns. params: window sizes, target columns, depth gate.
-        shifts: (H,) destagger column shifts (see :class:`StaggerCache`).
+        shifts: (H,) destagger column shifts (see :func:`grid_shifts`).
         phase: column grouping offset in [0, stride) (training-data augmentation; 0 serves).
     """
 
@@ -558,7 +558,7 @@ class PointNeighbourhood:
 
 def make_neighbourhood(
     xyz: F32, rng: F32, valid: Bool, grid: Grid | None, params: FeatureParams,
-    stagger: StaggerCache | None = None, phase: int = 0,
+    phase: int = 0,
     shifts: npt.NDArray[np.int64] | None = None, ring: npt.ArrayLike | None = None,
 ) -> Neighbourhood:
     """Image windows for an organised scan (``grid`` set); otherwise the windows of a
@@ -567,17 +567,15 @@ def make_neighbourhood(
     Args:
         xyz: (N, 3) float32 metres. rng: (N,) float32 metres. valid: (N,) bool.
         grid: the scan's range-image layout or None. params: feature parameters.
-        stagger: shift cache to reuse between scans of one sensor (None: measure).
         phase: column grouping of an image (see :class:`ImageNeighbourhood`).
-        shifts: (H,) destagger shifts already checked for this scan (the normals'): used
-            as they are (no second check, 0.3 ms per OS1-64 scan).
+        shifts: (H,) destagger shifts already measured on this scan (the normals'): used
+            as they are (None: measured here, 0.77 ms per OS1-64 scan).
         ring: (N,) ring id per point of an unorganised scan: the projection's rows (see
             :class:`ProjectedNeighbourhood`); None: rows from the elevation histogram.
     """
     if grid is not None:
         if shifts is None or shifts.shape != (grid.rows,):
-            cache = stagger if stagger is not None else StaggerCache()
-            shifts = cache.get(grid, xyz, valid)
+            shifts = grid_shifts(grid, xyz, valid)
         return ImageNeighbourhood(grid, rng, valid, params, shifts, phase)
     if params.unorganised == "projection":
         return ProjectedNeighbourhood(xyz, rng, valid, params, phase, ring)

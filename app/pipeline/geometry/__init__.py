@@ -20,7 +20,7 @@ The package, one module per concept:
 * :mod:`~app.pipeline.geometry.points`: ranges, beam vectors, :func:`prepare_points`,
   :func:`take_rows`, ``cos α``, the geometric α and :func:`quaternion_to_rotation`;
 * :mod:`~app.pipeline.geometry.stagger`: destagger shifts of Ouster range images
-  (:func:`stagger_shifts`, :class:`StaggerCache`);
+  (:func:`stagger_shifts`, :func:`grid_shifts`);
 * :mod:`~app.pipeline.geometry.organised`: range-image normals (:func:`organised_normals`;
   the estimators compared, with their measured errors and timings);
 * :mod:`~app.pipeline.geometry.rings`: the range image of an unorganised spinning scan
@@ -61,7 +61,7 @@ from app.pipeline.geometry.rings import (
     ring_projection,
     ring_ranks,
 )
-from app.pipeline.geometry.stagger import StaggerCache, stagger_shifts
+from app.pipeline.geometry.stagger import grid_shifts, stagger_shifts
 from app.pipeline.geometry.unorganised import (
     MAX_NORMAL_SITES,
     SITE_CELL_M,
@@ -81,12 +81,12 @@ __all__ = [
     "OrganisedMethod",
     "PreparedPoints",
     "RingProjection",
-    "StaggerCache",
     "beam_directions",
     "cos_incidence",
     "estimate_normals",
     "geometric_alpha",
     "grid_is_plausible",
+    "grid_shifts",
     "normal_sites",
     "organised_normals",
     "prepare_points",

@@ -46,8 +46,8 @@ def estimate_normals(
     Args:
         scan: the points (``scan.xyz`` (N, 3) float32 metres). rng: (N,) float32 metres.
         valid: (N,) bool, usable returns. params: the profile's normal parameters.
-        shifts: (H,) destagger shifts of an organised scan (e.g. from a :class:`StaggerCache`:
-            0.3 ms to check cached ones against 0.77 ms to measure); None measures them.
+        shifts: (H,) destagger shifts of an organised scan (:func:`grid_shifts`, 0.77 ms on
+            an OS1-64 scan); None measures them.
         ring: (N,) beam id per point of an unorganised scan (e.g. recovered from a
             laser-major point order, :func:`app.sensors.velodyne.rings_from_order`); None:
             the scan's own ``ring`` field, if any.

@@ -1,20 +1,22 @@
-"""Destaggering range images: the per-beam column shift, measured from the data and cached.
+"""Destaggering range images: the per-beam column shift, measured from each scan's data.
 
 Staggered Ouster data (RELLIS-3D ``.bin``, ouster-sdk frames) is destaggered before its
 normals are taken (:func:`stagger_shifts`, measured from the data), otherwise vertical image
 neighbours are up to 2.5° apart in azimuth. Measuring costs 0.77 ms on the 131,072-point
-RELLIS scan; :class:`StaggerCache` re-checks cached shifts in about 0.2-0.3 ms.
+RELLIS scan, and is done for every scan (:func:`grid_shifts`): shifts cached from one scan
+and re-checked on the next (0.2-0.3 ms) let one client's scan change the labels of every
+later client's (an audit's crafted scan stored shifts one column off on 19 beams, which every
+clean scan then passed the re-check with: 2,010 labels of the RELLIS scan changed).
 """
 
 from __future__ import annotations
 
 import functools
-import threading
 
 import numpy as np
 import numpy.typing as npt
 
-from app.pipeline.geometry.points import F32, Bool, Index
+from app.pipeline.geometry.points import F32, Bool
 from app.scan import Grid
 
 #: Columns sampled per row when estimating the stagger or checking a grid.
@@ -96,59 +98,10 @@ def stagger_shifts(xyz_img: F32, valid: Bool) -> npt.NDArray[np.int64]:
     return shifts
 
 
-class StaggerCache:
-    """Destagger shifts per grid, measured once and re-checked cheaply on every scan.
-
-    A sensor's stagger is fixed by its beam azimuth offsets. Measuring it
-    (:func:`stagger_shifts`) costs milliseconds; checking that the
-    cached shifts still align the beams costs about 0.2 ms: over 16 sampled columns, the
-    azimuths of the rows after destaggering must stay close to their column's mean azimuth
-    (median deviation below 0.5 columns, 95th percentile below 1.5).
-    """
-
-    def __init__(self) -> None:
-        self._shifts: dict[Grid, npt.NDArray[np.int64]] = {}
-        self._lock = threading.Lock()
-
-    def get(self, grid: Grid, xyz: F32, valid: Bool) -> npt.NDArray[np.int64]:
-        """(H,) int64 shifts for this scan (``xyz`` (N, 3) f32 m, ``valid`` (N,) bool)."""
-        cached = self._shifts.get(grid)
-        if cached is not None and _shifts_fit(grid, xyz, valid, cached):
-            return cached
-        shifts = stagger_shifts(grid.to_image(xyz), grid.to_image(valid))
-        with self._lock:
-            self._shifts[grid] = shifts
-        return shifts
-
-
-@functools.lru_cache(maxsize=16)
-def _check_index(grid: Grid, shifts: tuple[int, ...]) -> Index:
-    """(H, S) flat point indices of 16 sampled destaggered columns (all rows)."""
-    h, w = grid.rows, grid.cols
-    img_cols = (np.arange(0, w, max(1, w // 16))[None, :] + np.asarray(shifts)[:, None]) % w
-    rows = np.arange(h)[:, None]
-    flat = img_cols * h + rows if grid.order == "column-major" else rows * w + img_cols
-    out = np.ascontiguousarray(flat, dtype=np.intp)
-    out.setflags(write=False)
-    return out
-
-
-def _shifts_fit(grid: Grid, xyz: F32, valid: Bool, shifts: npt.NDArray[np.int64]) -> bool:
-    """Do ``shifts`` still put each sampled column's beams at one azimuth? (see StaggerCache)"""
-    flat = _check_index(grid, tuple(int(v) for v in shifts))
-    px = np.take(xyz[:, 0], flat)
-    py = np.take(xyz[:, 1], flat)
-    ok = np.take(valid, flat) & ((px != 0) | (py != 0))
-    n_ok = np.count_nonzero(ok)
-    if n_ok < 16:
-        return True  # nothing to check against (an almost empty scan): keep the cache
-    az = np.arctan2(py, px)
-    # Reference azimuth per column: the circular mean of its beams.
-    ref = np.arctan2(np.sum(np.sin(az) * ok, axis=0), np.sum(np.cos(az) * ok, axis=0))
-    dev = np.abs(np.mod(az - ref + np.pi, 2 * np.pi) - np.pi)[ok] * (grid.cols / (2 * np.pi))
-    # median below 0.5 columns and 95th percentile below 1.5 (counted, no sort)
-    return bool(np.count_nonzero(dev < 0.5) >= 0.5 * n_ok
-                and np.count_nonzero(dev < 1.5) >= 0.95 * n_ok)
+def grid_shifts(grid: Grid, xyz: F32, valid: Bool) -> npt.NDArray[np.int64]:
+    """(H,) int64 destagger shifts of one organised scan (``xyz`` (N, 3) f32 m, ``valid``
+    (N,) bool in ``grid``'s point order), measured from that scan alone."""
+    return stagger_shifts(grid.to_image(xyz), grid.to_image(valid))
 
 
 @functools.lru_cache(maxsize=16)
