@@ -28,6 +28,7 @@ from app.formats._common import (
     native,
     parse_fields,
     pick_intensity,
+    quoted,
     stack_xyz,
 )
 from app.scan import Scan
@@ -192,6 +193,14 @@ def _structured_intensity(dtype: np.dtype) -> str:
             raise BadInput(
                 f"NPY field {name!r} has dtype {sub}; x, y, z and intensity must be scalar "
                 "numbers (float32 preferred)"
+            )
+    for name in names:
+        # The other fields travel with the points (``ring`` is read by the routing and the
+        # projection): numbers only, as PLY and PCD can hold (a string ``ring`` was a 500).
+        if dtype[name].base.kind not in _NUMERIC_KINDS + "b":
+            raise BadInput(
+                f"NPY field {quoted(name)} has dtype {dtype[name]}; every field must hold "
+                "numbers (drop text, date or raw-byte fields before sending the scan)"
             )
     return intensity_name
 

@@ -232,6 +232,23 @@ def test_structured_missing_intensity() -> None:
         decode_scan(save(array), NPY)
 
 
+@pytest.mark.parametrize("dtype", ["<U4", "V4", "<M8[s]", "<c8"])
+def test_a_field_that_holds_no_numbers_is_refused(dtype: str) -> None:
+    """A string, raw-byte, date or complex ``ring`` reached the routing and was a 500."""
+    array = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                               ("intensity", "<f4"), ("ring", dtype)])
+    with pytest.raises(BadInput, match=r"NPY field 'ring' has dtype .*every field must hold "
+                                       "numbers"):
+        decode_scan(save(array), NPY)
+
+
+@pytest.mark.parametrize("dtype", ["|b1", "<u2", "<i8", "<f8"])
+def test_number_and_bool_fields_are_kept(dtype: str) -> None:
+    array = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                               ("intensity", "<f4"), ("ring", dtype)])
+    assert decode_scan(save(array), NPY).extra["ring"].dtype == np.dtype(dtype)
+
+
 def test_max_points_from_header() -> None:
     body = save(np.zeros((11, 4), np.float32))
     with pytest.raises(PayloadTooLarge, match="11 points"):
