@@ -14,6 +14,7 @@ here every count is checked against the bytes actually present first.
 from __future__ import annotations
 
 import io
+import struct
 from collections.abc import Sequence
 
 import numpy as np
@@ -34,6 +35,8 @@ from app.scan import Scan
 #: A PLY header longer than this is refused (real headers are a few hundred bytes); it keeps
 #: plyfile's character-by-character header reader away from a 64 MiB body with no newline.
 MAX_HEADER_BYTES = 64 * 1024
+#: Rows of list-property elements (a mesh's faces) measured after the vertices at the most.
+MAX_LIST_ROWS = 2_000_000
 _EXPECTED = "a PLY file whose vertex element has float properties x, y, z, intensity"
 #: numpy dtypes PLY can store, by (kind, itemsize).
 _PLY_TYPES = {("i", 1), ("u", 1), ("i", 2), ("u", 2), ("i", 4), ("u", 4), ("f", 4), ("f", 8)}
@@ -135,11 +138,73 @@ def _binary_vertices(
             f"{max(available, 0)} bytes of vertex data follow; the file is truncated or its "
             "header is wrong"
         )
-    if index == len(ply.elements) - 1:
-        check_no_trailing_data(body[offset + need:], "binary PLY",
-                               f"{vertex.count} vertices")
+    end = _binary_elements_end(body, ply, index + 1, offset + need)
+    after = ply.elements[index + 1:]
+    check_no_trailing_data(body[end:], "binary PLY", f"{vertex.count} vertices" + (
+        f" and the {', '.join(repr(e.name) for e in after)} rows after them" if after else ""))
     check_point_count(vertex.count, max_points, "the PLY vertex element")
     return np.frombuffer(body, dtype=dtype, count=vertex.count, offset=offset)
+
+
+def _binary_elements_end(body: memoryview, ply: PlyData, first: int, offset: int) -> int:
+    """Where the binary data of elements ``first``... (those after the vertex element) ends.
+
+    Their bytes are measured, not decoded, so that a vertex count lower than the data holds
+    cannot pass as a file with faces after its vertices (it silently lost points when only
+    a vertex-last file was checked for trailing data). Scalar elements have a fixed row size;
+    rows with list properties are walked one by one (a mesh's faces: ~1 s per million rows,
+    so at most :data:`MAX_LIST_ROWS` of them).
+    """
+    order = ply.byte_order
+    for element in ply.elements[first:]:
+        if not any(isinstance(p, PlyListProperty) for p in element.properties):
+            offset += element.count * element.dtype(order).itemsize
+            continue
+        if element.count > MAX_LIST_ROWS:
+            raise BadInput(
+                f"the PLY element {element.name!r} has {element.count} rows with list "
+                f"properties (more than {MAX_LIST_ROWS}); send the points without it"
+            )
+        offset = _walk_list_rows(body, element, order, offset)
+    if offset > body.nbytes:
+        raise BadInput("the binary PLY data ends before the elements its header declares; "
+                       "the file is truncated or its header is wrong")
+    return offset
+
+
+def _walk_list_rows(body: memoryview, element: PlyElement, order: str, offset: int) -> int:
+    """The offset after ``element``'s binary rows, which start at ``offset`` (past the body's
+    end when the rows do not fit in it)."""
+    # Per property: (struct of its list length, item size) or (None, its own size).
+    steps: list[tuple[struct.Struct | None, int]] = []
+    for prop in element.properties:
+        if isinstance(prop, PlyListProperty):
+            length, item = (np.dtype(t) for t in prop.list_dtype(order))
+            if length.kind not in "iu":
+                raise BadInput(f"PLY list property {prop.name!r} has a {length} length; "
+                               "list lengths are integers")
+            # numpy's type characters are struct's: B b H h I i (standard sizes with < or >)
+            steps.append((struct.Struct(("<" if order == "<" else ">") + length.char),
+                          item.itemsize))
+        else:
+            steps.append((None, np.dtype(prop.dtype(order)).itemsize))
+    size = body.nbytes
+    try:
+        for _ in range(element.count):
+            for length_of, item in steps:
+                if length_of is None:
+                    offset += item
+                    continue
+                (n,) = length_of.unpack_from(body, offset)
+                if n < 0:
+                    raise BadInput(f"a row of PLY element {element.name!r} has a negative "
+                                   "list length; the file is corrupt")
+                offset += length_of.size + n * item
+            if offset > size:
+                break
+    except struct.error:
+        return size + 1  # a list length past the end of the body
+    return offset
 
 
 def _ascii_vertices(
@@ -180,13 +245,20 @@ def _ascii_vertices(
             f"the ascii PLY data holds {data.shape[0]} vertex lines, not the {vertex.count} "
             "its header claims (blank lines are not allowed)"
         )
-    extra = (sum(1 for line in lines[start + vertex.count:] if line.strip())
-             if index == len(ply.elements) - 1 else 0)
-    if extra:
+    # One line per row of every element after the vertices too (a mesh's faces): a vertex
+    # count lower than the data holds cannot pass as a file with faces after its vertices.
+    later = sum(element.count for element in ply.elements[index + 1:])
+    rest = sum(1 for line in lines[start + vertex.count:] if line.strip())
+    if rest > later:
         raise BadInput(
-            f"the ascii PLY data holds {extra} more lines than the {vertex.count} vertices its "
-            "header declares; the header's point count is wrong (set it to the number of "
-            "points in the file)"
+            f"the ascii PLY data holds {rest - later} more lines than the {vertex.count} "
+            f"vertices{' and the rows after them' if later else ''} its header declares; the "
+            "header's point count is wrong (set it to the number of points in the file)"
+        )
+    if rest < later:
+        raise BadInput(
+            f"the ascii PLY data ends {later - rest} lines before the rows its header declares "
+            "after the vertices; the file is truncated or its header is wrong"
         )
     return data
 

@@ -237,6 +237,50 @@ def test_a_header_claiming_fewer_vertices_than_the_data_holds_is_refused() -> No
         decode_scan(header("ascii", ("vertex", 8, FLOAT_XYZI)) + text, PLY)
 
 
+FACES = ["list uchar int vertex_indices"]
+
+
+def _faces(n: int, byte_order: str = "<") -> bytes:
+    rows = np.zeros(n, dtype=[("n", "u1"), ("i", f"{byte_order}i4", (3,))])
+    rows["n"], rows["i"] = 3, np.arange(3 * n).reshape(n, 3)
+    return rows.tobytes()
+
+
+@pytest.mark.parametrize("faces", [0, 5])
+def test_a_lying_vertex_count_cannot_hide_behind_a_later_element(faces: int) -> None:
+    """The trailing-data check ran for vertex-last files only: `element face 0` after a
+    vertex count of half the data gave a 200 for half the scan (audit)."""
+    rows = xyzi_rows(10)
+    binary = (header("binary_little_endian", ("vertex", 8, FLOAT_XYZI), ("face", faces, FACES))
+              + rows.tobytes() + _faces(faces))
+    with pytest.raises(BadInput, match=r"binary PLY (holds|data ends)"):
+        decode_scan(binary, PLY)
+    text = "".join(" ".join(str(v) for v in r) + "\n" for r in rows.tolist())
+    text += "3 0 1 2\n" * faces
+    with pytest.raises(BadInput, match=r"ascii PLY data (holds 2 more lines|ends)"):
+        decode_scan(header("ascii", ("vertex", 8, FLOAT_XYZI), ("face", faces, FACES))
+                    + text.encode(), PLY)
+
+
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_faces_after_the_vertices_are_measured_to_the_last_byte(order: str) -> None:
+    rows = xyzi_rows(10).astype([(n, f"{order}f4") for n in ("x", "y", "z", "intensity")])
+    fmt = "binary_little_endian" if order == "<" else "binary_big_endian"
+    head = header(fmt, ("vertex", 10, FLOAT_XYZI), ("face", 4, FACES),
+                  ("stamp", 1, ["double t"]))
+    body = head + rows.tobytes() + _faces(4, order) + b"\0" * 8
+    np.testing.assert_array_equal(decode_scan(body, PLY).xyz[:, 1], rows["y"])
+    with pytest.raises(BadInput, match=r"holds 1 bytes after the 10 vertices and the 'face', "
+                                       r"'stamp' rows after them"):
+        decode_scan(body + b"\x01", PLY)
+    with pytest.raises(BadInput, match="ends before the elements its header declares"):
+        decode_scan(body[:-1], PLY)
+    text = head.replace(fmt.encode(), b"ascii") + "".join(
+        " ".join(str(v) for v in r) + "\n" for r in rows.tolist()).encode()
+    with pytest.raises(BadInput, match="ends 5 lines before the rows its header declares"):
+        decode_scan(text, PLY)
+
+
 def test_a_final_newline_after_the_data_is_accepted() -> None:
     rows = xyzi_rows(3)
     binary = header("binary_little_endian", ("vertex", 3, FLOAT_XYZI)) + rows.tobytes()
@@ -362,3 +406,12 @@ def test_bad_extra_name_is_refused_on_encode() -> None:
     scan = Scan(base.xyz, base.intensity, extra={"two words": np.zeros(2)})
     with pytest.raises(InvalidParameter, match="cannot be a PLY property"):
         encode_scan(scan, PLY)
+
+
+def test_more_list_rows_after_the_vertices_than_measured_is_refused() -> None:
+    from app.formats.ply import MAX_LIST_ROWS
+
+    body = (header("binary_little_endian", ("vertex", 2, FLOAT_XYZI),
+                   ("face", MAX_LIST_ROWS + 1, FACES)) + xyzi_rows(2).tobytes())
+    with pytest.raises(BadInput, match=f"has {MAX_LIST_ROWS + 1} rows with list properties"):
+        decode_scan(body, PLY)
