@@ -220,7 +220,7 @@ class _Segmenter:
         if self.client is not None:
             import httpx
 
-            from app.client import LidarSegHTTPError
+            from app.client import LidarSegHTTPError, LidarSegProtocolError
 
             try:
                 resp = self.client.segment_file(
@@ -229,6 +229,8 @@ class _Segmenter:
                 )
             except LidarSegHTTPError as exc:
                 raise _client_error(exc) from exc
+            except LidarSegProtocolError as exc:
+                raise _Unreachable(f"{self.url}: {exc}") from exc
             except httpx.TransportError as exc:
                 raise _Unreachable(f"cannot reach the server at {self.url}: {exc}") from exc
             labels: np.ndarray = resp.labels
@@ -247,10 +249,14 @@ class _Segmenter:
             return
         import httpx
 
+        from app.client import LidarSegProtocolError
+
         try:
             self.client.health()
         except httpx.TransportError as exc:
             raise _Unreachable(f"cannot reach the server at {self.url}: {exc}") from exc
+        except LidarSegProtocolError as exc:
+            raise _Unreachable(f"{self.url}: {exc}") from exc
         except Exception as exc:
             raise _client_error(exc) from exc
 
@@ -260,7 +266,8 @@ class _Segmenter:
 
 
 class _Unreachable(LidarSegError):
-    """The server cannot be reached: stops a folder run (every other file would fail too)."""
+    """The server cannot be reached, or what answers is no lidarseg server: stops a folder
+    run (every other file would fail too)."""
 
 
 def _count(labels: np.ndarray) -> dict[str, int]:

@@ -3,7 +3,11 @@
 
 Both share one request builder and one response parser (:class:`_Api`); they differ only in how
 the request is sent. Every HTTP error answer raises :class:`LidarSegHTTPError` carrying the
-server's one-sentence ``error``; network failures are httpx's own exceptions.
+server's one-sentence ``error``; an answer lidarseg never sends (another service on the port, a
+proxy's redirect, a broken server: a short, oversized or garbled body, unknown label ids)
+raises :class:`LidarSegProtocolError`; network failures are httpx's own exceptions, and an
+answer that has not fully arrived within the client's ``timeout`` is an ``httpx.ReadTimeout``
+(the timeout bounds the whole answer, not each read of it).
 
 >>> with LidarSegClient("http://127.0.0.1:8000") as c:            # doctest: +SKIP
 ...     r = c.segment_file("000001.bin")
@@ -15,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +30,10 @@ import httpx
 import numpy as np
 import numpy.typing as npt
 
+from app.errors import LidarSegError
 from app.formats import encode_scan, media_type_for_path
+from app.formats._common import read_file
+from app.reports.ontology import RELLIS_ONTOLOGY
 from app.scan import Scan
 
 T = TypeVar("T")
@@ -33,7 +41,22 @@ PathLike = str | os.PathLike[str]
 ScanBody = Scan | bytes | bytearray | memoryview | npt.NDArray[Any]
 
 OCTET = "application/octet-stream"
+#: The most an error answer may hold (it is one sentence; more is not lidarseg's).
+MAX_ERROR_BYTES = 1 << 20
+#: The most any other answer may hold; a /segment answer also at most this per point (a
+#: features npy with x, y, z is 28 bytes per point) plus MAX_ERROR_BYTES for its header.
+MAX_ANSWER_BYTES = 64 << 20
+SEGMENT_BYTES_PER_POINT = 32
+#: Characters of a server's error sentence kept in the exception.
+MAX_MESSAGE_CHARS = 500
 NPY = "application/x-npy"
+
+
+class LidarSegProtocolError(LidarSegError):
+    """The server's answer is not one a lidarseg server sends (see the module docstring).
+
+    A :class:`~app.errors.LidarSegError` outside the HTTP table: the CLI prints its one
+    sentence and exits 1 (the server's fault, not the user's input)."""
 
 
 class LidarSegHTTPError(Exception):
@@ -85,22 +108,27 @@ class _Call(Generic[T]):
     files: list[tuple[str, tuple[str, bytes, str]]] | None = None
 
 
-def _error_message(resp: httpx.Response) -> str:
+def _json_or_none(resp: httpx.Response) -> Any:
+    """The answer's JSON, or None when it is none (nested too deep to parse included)."""
     try:
-        body = resp.json()
-    except ValueError:
-        body = None
+        return resp.json()
+    except (ValueError, RecursionError):
+        return None
+
+
+def _error_message(resp: httpx.Response) -> str:
+    body = _json_or_none(resp)
     if isinstance(body, dict) and isinstance(body.get("error"), str):
-        return body["error"]
-    text = resp.text.strip()
-    return text[:200] if text else resp.reason_phrase
+        message: str = body["error"]
+    else:
+        message = " ".join(resp.text.split()) or resp.reason_phrase
+    if len(message) > MAX_MESSAGE_CHARS:
+        message = message[: MAX_MESSAGE_CHARS - 3] + "..."
+    return message
 
 
 def _candidates(resp: httpx.Response) -> list[dict[str, Any]]:
-    try:
-        body = resp.json()
-    except ValueError:
-        return []
+    body = _json_or_none(resp)
     found = body.get("candidates") if isinstance(body, dict) else None
     return [c for c in found if isinstance(c, dict)] if isinstance(found, list) else []
 
@@ -112,7 +140,52 @@ def _check(resp: httpx.Response, *, ok: tuple[int, ...] = ()) -> httpx.Response:
 
 
 def _json(resp: httpx.Response) -> Any:
-    return _check(resp).json()
+    _check(resp)
+    body = _json_or_none(resp)
+    if body is None:
+        raise LidarSegProtocolError(
+            f"the server answered {resp.status_code} to {resp.request.url.path} with no JSON "
+            f"({resp.headers.get('content-type') or 'no content type'}); is it a lidarseg server?"
+        )
+    return body
+
+
+def answer_limit(resp: httpx.Response) -> int:
+    """How many bytes of ``resp``'s body may be read (from its status and headers)."""
+    if resp.status_code >= 400:
+        return MAX_ERROR_BYTES
+    points = resp.headers.get("x-points", "")
+    if points.isdigit() and resp.request.url.path.endswith("/segment"):
+        return SEGMENT_BYTES_PER_POINT * int(points) + MAX_ERROR_BYTES
+    return MAX_ANSWER_BYTES
+
+
+class _AnswerBody:
+    """Collects a streamed answer's chunks within its byte limit and the call's deadline."""
+
+    def __init__(self, resp: httpx.Response, deadline: float, timeout_s: float) -> None:
+        self.resp, self.deadline, self.timeout_s = resp, deadline, timeout_s
+        self.limit = answer_limit(resp)
+        self.chunks: list[bytes] = []
+        self.size = 0
+
+    def add(self, chunk: bytes) -> None:
+        self.size += len(chunk)
+        if self.size > self.limit:
+            raise LidarSegProtocolError(
+                f"the server's {self.resp.status_code} answer to {self.resp.request.url.path} "
+                f"goes on past {self.limit} bytes, more than lidarseg sends; is it a lidarseg "
+                "server?"
+            )
+        if time.monotonic() > self.deadline:
+            raise httpx.ReadTimeout(
+                f"the answer did not arrive within {self.timeout_s:g} s", request=self.resp.request)
+        self.chunks.append(chunk)
+
+    def response(self) -> httpx.Response:
+        """The answer with its whole body, for the parsers."""
+        return httpx.Response(self.resp.status_code, headers=self.resp.headers,
+                              content=b"".join(self.chunks), request=self.resp.request)
 
 
 def parse_server_timing(value: str) -> dict[str, float]:
@@ -128,15 +201,41 @@ def parse_server_timing(value: str) -> dict[str, float]:
     return out
 
 
+def _not_labels(resp: httpx.Response, why: str) -> LidarSegProtocolError:
+    return LidarSegProtocolError(
+        f"the server's {resp.status_code} answer to /segment is not a lidarseg answer: {why}; "
+        "is it a lidarseg server?")
+
+
 def _parse_segment(resp: httpx.Response) -> SegmentResponse:
     _check(resp)
     h = resp.headers
+    if resp.status_code != 200:
+        raise _not_labels(resp, "labels come with 200")
+    points = h.get("x-points", "")
+    if not points.isdigit():
+        raise _not_labels(resp, "it has no X-Points header")
+    n = int(points)
+    media = h.get("content-type", "").split(";", 1)[0].strip().lower()
     features = None
-    if h.get("content-type", "").startswith(NPY):
-        features = np.load(io.BytesIO(resp.content), allow_pickle=False)
-        labels = np.asarray(features["label"], dtype=np.uint32)
-    else:
+    if media == NPY:
+        try:
+            features = np.load(io.BytesIO(resp.content), allow_pickle=False)
+            labels = np.asarray(features["label"], dtype=np.uint32)
+        except (ValueError, TypeError, KeyError, IndexError, EOFError, OSError) as exc:
+            raise _not_labels(resp, f"its npy body does not load ({exc})") from exc
+        if features.shape != (n,):
+            raise _not_labels(resp, f"its npy body has shape {features.shape} for {n} points")
+    elif media == OCTET:
+        if len(resp.content) != 4 * n:
+            raise _not_labels(resp, f"{len(resp.content)} bytes for {n} points (4 each)")
         labels = np.frombuffer(resp.content, dtype="<u4").astype(np.uint32)
+    else:
+        raise _not_labels(resp, f"its content type is {media or 'missing'}")
+    unknown = np.setdiff1d(np.unique(labels), np.fromiter(RELLIS_ONTOLOGY, np.uint32))
+    if unknown.size:
+        raise _not_labels(resp, f"it holds label ids {unknown[:5].tolist()} that are no "
+                                "RELLIS-3D ids")
     version = h.get("x-profile-version", "")
     return SegmentResponse(
         labels=labels,
@@ -166,7 +265,7 @@ def _scan_body(scan: ScanBody, media_type: str) -> bytes:
 
 def _file_part(name: str, path: PathLike, media_type: str) -> tuple[str, tuple[str, bytes, str]]:
     p = Path(path)
-    return name, (p.name, p.read_bytes(), media_type)
+    return name, (p.name, read_file(p, f"the {name} file"), media_type)
 
 
 class _Api:
@@ -285,9 +384,15 @@ class LidarSegClient:
         self._http = http if http is not None else httpx.Client(
             **_http_kwargs(base_url, timeout))
         self._api = _Api(token)
+        self._timeout_s = float(timeout)
 
     def _send(self, call: _Call[T]) -> T:
-        return call.parse(self._http.request(call.method, call.path, **self._api.send_kwargs(call)))
+        deadline = time.monotonic() + self._timeout_s
+        with self._http.stream(call.method, call.path, **self._api.send_kwargs(call)) as resp:
+            body = _AnswerBody(resp, deadline, self._timeout_s)
+            for chunk in resp.iter_bytes():
+                body.add(chunk)
+        return call.parse(body.response())
 
     def segment(
         self,
@@ -318,7 +423,7 @@ class LidarSegClient:
         ego_box: str | None = None,
     ) -> SegmentResponse:
         """Segment a scan file (``.bin``, ``.npy``, ``.ply``, ``.pcd``, type by extension)."""
-        return self.segment(Path(path).read_bytes(), sensor=sensor,
+        return self.segment(read_file(path, "scan file"), sensor=sensor,
                             media_type=media_type_for_path(path),
                             intensity_scale=intensity_scale, fields=fields, features=features,
                             ego_box=ego_box)
@@ -380,10 +485,16 @@ class AsyncLidarSegClient:
         self._http = http if http is not None else httpx.AsyncClient(
             **_http_kwargs(base_url, timeout))
         self._api = _Api(token)
+        self._timeout_s = float(timeout)
 
     async def _send(self, call: _Call[T]) -> T:
-        resp = await self._http.request(call.method, call.path, **self._api.send_kwargs(call))
-        return call.parse(resp)
+        deadline = time.monotonic() + self._timeout_s
+        async with self._http.stream(call.method, call.path,
+                                     **self._api.send_kwargs(call)) as resp:
+            body = _AnswerBody(resp, deadline, self._timeout_s)
+            async for chunk in resp.aiter_bytes():
+                body.add(chunk)
+        return call.parse(body.response())
 
     async def segment(
         self,
@@ -410,7 +521,7 @@ class AsyncLidarSegClient:
         features: bool = False,
         ego_box: str | None = None,
     ) -> SegmentResponse:
-        return await self.segment(Path(path).read_bytes(), sensor=sensor,
+        return await self.segment(read_file(path, "scan file"), sensor=sensor,
                                   media_type=media_type_for_path(path),
                                   intensity_scale=intensity_scale, fields=fields,
                                   features=features, ego_box=ego_box)

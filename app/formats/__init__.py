@@ -31,6 +31,7 @@ from app.formats._common import (
     KNOWN_FIELDS,
     as_byte_view,
     quoted,
+    read_file,
 )
 from app.formats.labels import (
     LABEL_EXTENSION,
@@ -223,11 +224,7 @@ def read_scan(
     if not p.exists():
         raise BadInput(f"no such file: {p}")
     fmt = format_for_path(p)
-    try:
-        body = p.read_bytes()
-    except OSError as exc:
-        raise BadInput(f"cannot read scan file {p}: {exc.strerror or exc}") from exc
-    return _decode(body, fmt, fields, max_points)
+    return _decode(read_file(p, "scan file"), fmt, fields, max_points)
 
 
 def _encode(scan: Scan, fmt: str, ascii: bool) -> bytes:

@@ -6,8 +6,11 @@ build on these so that every format answers the same mistakes with the same sent
 
 from __future__ import annotations
 
+import os
 import re
+import stat
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -203,3 +206,43 @@ def describe_exception(exc: BaseException) -> str:
     first = as_clause(text[0]) if text else ""
     first = first or type(exc).__name__
     return first if len(first) <= 200 else first[:197] + "..."
+
+
+#: The largest file the CLI and the client read as one scan or label file (the service takes
+#: 64 MiB bodies by default; an ascii PLY of 2M points is ~60 MB).
+MAX_FILE_BYTES = 1 << 30
+
+
+def read_file(path: str | os.PathLike[str], what: str, max_bytes: int = MAX_FILE_BYTES) -> bytes:
+    """The bytes of the regular file ``path`` (``what`` names it in messages: "scan file").
+
+    A device (``/dev/zero``: every byte of memory), a FIFO (blocks until a writer comes, maybe
+    never), a folder or a file over ``max_bytes`` is refused before it is opened; a file that
+    grows past ``max_bytes`` while it is read is refused too.
+
+    Raises:
+        BadInput: missing, not a regular file, or unreadable. PayloadTooLarge: too large.
+    """
+    p = Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise BadInput(f"no such file: {p}") from None
+    except OSError as exc:
+        raise BadInput(f"cannot read {what} {p}: {exc.strerror or exc}") from exc
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a folder" if stat.S_ISDIR(st.st_mode)
+                else "not a regular file (a device, FIFO or socket)")
+        raise BadInput(f"{what} {p} is {kind}; pass a file")
+    too_large = PayloadTooLarge(f"{what} {p} is larger than {max_bytes >> 20} MiB, more than one "
+                                "scan holds")
+    if st.st_size > max_bytes:
+        raise too_large
+    try:
+        with p.open("rb") as f:
+            body = f.read(max_bytes + 1)
+    except OSError as exc:
+        raise BadInput(f"cannot read {what} {p}: {exc.strerror or exc}") from exc
+    if len(body) > max_bytes:
+        raise too_large
+    return body

@@ -13,7 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import BadInput, InvalidParameter
-from app.formats._common import as_byte_view
+from app.formats._common import as_byte_view, read_file
 
 LabelArray = npt.NDArray[np.uint32]
 #: The file extension and media type of label files and label responses.
@@ -60,14 +60,7 @@ def read_labels(path: str | os.PathLike[str], *, n_points: int | None = None) ->
         BadInput: the file is missing, unreadable or malformed.
         InvalidParameter: N differs from ``n_points``.
     """
-    p = Path(path)
-    try:
-        body = p.read_bytes()
-    except FileNotFoundError as exc:
-        raise BadInput(f"no such file: {p}") from exc
-    except OSError as exc:
-        raise BadInput(f"cannot read label file {p}: {exc.strerror or exc}") from exc
-    return decode_labels(body, n_points=n_points)
+    return decode_labels(read_file(path, "label file"), n_points=n_points)
 
 
 def _as_label_array(labels: npt.ArrayLike) -> LabelArray:

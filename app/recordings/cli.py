@@ -106,12 +106,14 @@ class _Labeller:
         import httpx
 
         from app.cli import _client_error, _Unreachable
-        from app.client import LidarSegHTTPError
+        from app.client import LidarSegHTTPError, LidarSegProtocolError
 
         try:
             resp = self.client.segment(rec.scan, sensor=sensor, ego_box=self.ego_box_text)
         except LidarSegHTTPError as exc:
             raise _client_error(exc) from exc
+        except LidarSegProtocolError as exc:
+            raise _Unreachable(f"{self.url}: {exc}") from exc
         except httpx.TransportError as exc:
             raise _Unreachable(f"cannot reach the server at {self.url}: {exc}") from exc
         return np.asarray(resp.labels, dtype=np.uint32), str(resp.sensor)

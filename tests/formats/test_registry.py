@@ -17,6 +17,7 @@ from app.formats import (
     encode_scan,
     format_for_media_type,
     media_type_for_path,
+    read_labels,
     read_scan,
     write_scan,
 )
@@ -135,8 +136,37 @@ def test_read_scan_unknown_extension(tmp_path: Path) -> None:
 
 def test_read_scan_directory(tmp_path: Path) -> None:
     (tmp_path / "dir.bin").mkdir()
-    with pytest.raises(BadInput, match="cannot read scan file"):
+    with pytest.raises(BadInput, match=r"scan file .*dir.bin is a folder; pass a file"):
         read_scan(tmp_path / "dir.bin")
+
+
+def test_special_files_are_refused_before_they_are_opened(tmp_path: Path) -> None:
+    """/dev/zero was read until memory ran out (MemoryError, exit 1); a FIFO without a
+    writer blocked the CLI for good (audit)."""
+    import os
+
+    zero = tmp_path / "zero.bin"
+    zero.symlink_to("/dev/zero")
+    with pytest.raises(BadInput, match="is not a regular file"):
+        read_scan(zero)
+    fifo = tmp_path / "fifo.bin"
+    os.mkfifo(fifo)
+    with pytest.raises(BadInput, match="is not a regular file"):
+        read_scan(fifo)  # returns at once: the FIFO is never opened
+    with pytest.raises(BadInput, match=r"label file .* is not a regular file"):
+        read_labels(fifo)
+
+
+def test_a_file_larger_than_any_scan_is_refused_unread(tmp_path: Path) -> None:
+    from app.errors import PayloadTooLarge
+    from app.formats._common import read_file
+
+    big = tmp_path / "big.bin"
+    with big.open("wb") as f:
+        f.truncate(2 << 20)  # sparse: nothing is written
+    with pytest.raises(PayloadTooLarge, match="larger than 1 MiB"):
+        read_file(big, "scan file", max_bytes=1 << 20)
+    assert len(read_file(big, "scan file", max_bytes=2 << 20)) == 2 << 20
 
 
 def test_write_scan_to_an_impossible_path(tmp_path: Path) -> None:
