@@ -119,14 +119,16 @@ def check_point_count(n: int, max_points: int | None, what: str) -> None:
         )
 
 
-def check_no_trailing_data(rest: memoryview | bytes, what: str, declared: str) -> None:
-    """Refuse bytes after the data a header declares, unless they are only whitespace (a final
-    newline some writers add): a header that claims fewer points than the body holds would
-    otherwise lose the rest of the scan without a word. ``what``: the format ("binary PLY");
-    ``declared``: what the header claims ("30000 vertices")."""
+def check_no_trailing_data(rest: memoryview | bytes, what: str, declared: str,
+                           row_bytes: int) -> None:
+    """Refuse bytes after the data a header declares, unless they are whitespace shorter than
+    one row (a final newline some writers add): a header that claims fewer points than the
+    body holds would otherwise lose the rest of the scan without a word, and rows whose bytes
+    happen to be blanks (float32 0x20202020 is 1.4e-19) are rows all the same. ``what``: the
+    format ("binary PLY"); ``declared``: what the header claims ("30000 vertices");
+    ``row_bytes``: the size of one point's row."""
     n = len(rest)
-    # Only a short tail is looked at (no copy of a large one: it cannot be a final newline).
-    if n > 4096 or (n and bytes(rest).strip()):
+    if n >= max(1, min(row_bytes, 4096)) or (n and bytes(rest).strip()):
         raise BadInput(
             f"the {what} holds {n} bytes after the {declared} its header declares; "
             "the header's point count is wrong (set it to the number of points in the file)"

@@ -145,8 +145,9 @@ def decode(
         )
     # numpy.save writes nothing after the data: more bytes mean a header that claims fewer
     # points than the body holds, and np.load would drop the rest of the scan silently.
+    row_bytes = dtype.itemsize * (math.prod(shape[1:]) if len(shape) > 1 else 1)
     check_no_trailing_data(body[fp.tell() + claimed :], "NPY file",
-                           f"shape {shape} array of {dtype}")
+                           f"shape {shape} array of {dtype}", row_bytes)
     check_point_count(n, max_points, "the NPY array")
 
     fp.seek(0)

@@ -177,7 +177,8 @@ def _check_data_size(body: memoryview, offset: int, meta: MetaData) -> None:
                 f"{available} bytes of binary data follow; the file is truncated or its header "
                 "is wrong"
             )
-        check_no_trailing_data(body[offset + need:], "binary PCD", f"{meta.points} points")
+        check_no_trailing_data(body[offset + need:], "binary PCD", f"{meta.points} points",
+                               row)
     elif meta.data in _COMPRESSED:
         if available < 8:
             raise BadInput(
@@ -190,7 +191,7 @@ def _check_data_size(body: memoryview, offset: int, meta: MetaData) -> None:
                 "follow; the file is truncated"
             )
         check_no_trailing_data(body[offset + 8 + compressed:], "compressed PCD",
-                               f"{compressed}-byte compressed block")
+                               f"{compressed}-byte compressed block", row)
         if uncompressed != need:
             raise BadInput(
                 f"the compressed PCD block expands to {uncompressed} bytes but {meta.points} "

@@ -141,7 +141,8 @@ def _binary_vertices(
     end = _binary_elements_end(body, ply, index + 1, offset + need)
     after = ply.elements[index + 1:]
     check_no_trailing_data(body[end:], "binary PLY", f"{vertex.count} vertices" + (
-        f" and the {', '.join(repr(e.name) for e in after)} rows after them" if after else ""))
+        f" and the {', '.join(repr(e.name) for e in after)} rows after them" if after else ""),
+        dtype.itemsize)
     check_point_count(vertex.count, max_points, "the PLY vertex element")
     return np.frombuffer(body, dtype=dtype, count=vertex.count, offset=offset)
 

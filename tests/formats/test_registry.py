@@ -180,3 +180,16 @@ def test_non_finite_values_are_data_in_every_format() -> None:
         again = decode_scan(encode_scan(scan, media_type), media_type)
         assert np.isnan(again.xyz[1, 0]) and np.isinf(again.intensity[2])
         assert again.xyz[3, 2] == np.float32(1e30)
+
+
+@pytest.mark.parametrize("media_type", ["application/x-npy", "application/x-ply",
+                                        "application/x-pcd"])
+def test_a_row_of_blank_bytes_after_the_declared_points_is_a_row(media_type: str) -> None:
+    """Up to 4,096 bytes of whitespace were allowed after binary data (for a final newline):
+    a header one point short, followed by a row whose bytes are spaces (float32 1.4e-19),
+    lost that point silently (audit). A final newline is still fine."""
+    body = encode_scan(make_scan(9), media_type)
+    row = b" " * 16  # x, y, z, intensity float32
+    with pytest.raises(BadInput, match="bytes after the"):
+        decode_scan(body + row, media_type)
+    assert len(decode_scan(body + b"\n", media_type)) == 9
