@@ -51,6 +51,8 @@ def decode(
     row_bytes = _FLOAT.itemsize * len(names)
     n_bytes = body.nbytes
     layout = ",".join(names)
+    if len(layout) > 80:  # echoed in the messages below: one sentence, not a page
+        layout = layout[:77] + "..."
     if n_bytes == 0:
         raise BadInput(
             f"the scan has no points: the body is empty; send little-endian float32 rows of "

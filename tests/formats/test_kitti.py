@@ -153,3 +153,14 @@ def test_real_nuscenes_sweep_with_ring() -> None:
     assert float(ring.max()) == 31.0
     assert float(scan.intensity.min()) >= 0.0
     assert float(scan.intensity.max()) <= 255.0
+
+
+def test_a_long_fields_layout_is_cut_in_the_message() -> None:
+    """5,000 '_' fields made a 10,180-character error (audit)."""
+    from app.errors import BadInput
+    from app.formats import decode_scan
+
+    fields = ["x", "y", "z", "intensity"] + ["_"] * 5000
+    with pytest.raises(BadInput) as err:
+        decode_scan(b"\0" * 48, "application/octet-stream", fields=fields)
+    assert len(str(err.value)) < 300 and "5004 float32 fields x,y,z,intensity,_" in str(err.value)
