@@ -221,6 +221,14 @@ class ModelStore:
                 _write_durable(tmp / CHECKSUMS, json.dumps(sums, indent=2, sort_keys=True).encode())
                 _fsync_dir(tmp)
                 version = max(self.versions(name), default=0) + 1
+                # A new profile's ACTIVE is written before its first version appears: a crash
+                # between the two leaves no version, i.e. no profile (listed, served or
+                # blocking /readyz), and the registration can simply be made again. Written
+                # after, a crash left a profile with no active version: /readyz 503 on every
+                # replica and the name taken, until an operator activated it by hand.
+                first = activate and version == 1
+                if first:
+                    self._write_active(pdir, version)
                 os.rename(tmp, pdir / str(version))
                 _fsync_dir(pdir)
             except OSError as exc:
@@ -230,7 +238,7 @@ class ModelStore:
                     f"could not write a new version of {name!r} to the model store ({reason}); "
                     "nothing was changed"
                 ) from exc
-            if activate:
+            if activate and not first:
                 self._write_active(pdir, version)
             return version
 

@@ -149,3 +149,50 @@ def test_disk_refusing_writes_leaves_store_unchanged(
     assert store.versions("p") == [1]
     assert store.active_version("p") == 1
     assert [p.name for p in (tmp_path / "p").iterdir() if p.name.startswith(".tmp")] == []
+
+
+class _Crash(BaseException):
+    """The process dying at this point (nothing after it runs, no cleanup handler either)."""
+
+
+@pytest.mark.parametrize("new_profile", [True, False])
+def test_a_crash_while_a_new_profile_is_published_leaves_no_profile(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, new_profile: bool
+) -> None:
+    """Killed after the first version was renamed in and before ACTIVE was written, a
+    registration left a profile without an active version: /readyz 503 on every replica and
+    the name taken (409) until an operator activated it by hand (audit). Now ACTIVE comes
+    first: a crash before the version appears leaves no profile, and the same registration
+    succeeds when made again."""
+    import app.store as store_mod
+
+    store = ModelStore(tmp_path)
+
+    def crash(self: ModelStore, pdir: Path, version: int) -> None:
+        raise _Crash  # dies while writing ACTIVE (before: just after the version appeared)
+
+    monkeypatch.setattr(store_mod.ModelStore, "_write_active", crash)
+    with pytest.raises(_Crash):
+        store.publish("p", FILES, activate=True, new_profile=new_profile)
+    monkeypatch.undo()
+    again = ModelStore(tmp_path)  # the restarted service
+    assert again.profiles() == [] and not again.has_profile("p")
+    assert again.publish("p", FILES, activate=True, new_profile=new_profile) == 1
+    assert again.active_version("p") == 1 and again.verify("p", 1)
+
+
+def test_a_crash_before_a_refit_is_activated_keeps_the_previous_version(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store = ModelStore(tmp_path)
+    store.publish("p", FILES, activate=True)
+    import app.store as store_mod
+
+    def crash(self: ModelStore, pdir: Path, version: int) -> None:
+        raise _Crash
+
+    monkeypatch.setattr(store_mod.ModelStore, "_write_active", crash)
+    with pytest.raises(_Crash):
+        store.publish("p", FILES, activate=True)
+    monkeypatch.undo()
+    assert store.versions("p") == [1, 2] and store.active_version("p") == 1
