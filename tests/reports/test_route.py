@@ -155,3 +155,46 @@ def test_velodyne_version_shows_its_q(client: TestClient) -> None:
 def test_bad_names_and_versions_are_json_errors(client: TestClient, path: str,
                                                 status: int) -> None:
     assert_error(client.get(str(client.base_url) + path), status)
+
+
+def test_pages_waiting_to_be_drawn_are_bounded_and_starve_nothing(
+        client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Pages were drawn in the shared threadpool: 44 clients on uncached pages held every
+    thread, and GET /profiles waited 3.6-17 s (audit). Draws now run one at a time on a limiter
+    of their own, at most MAX_RENDER_WAITERS wait for one (others: 503 with Retry-After), and
+    the other routes go on answering meanwhile."""
+    import threading
+    import time
+
+    import app.reports.html as html
+    from app.api.routes import reports
+
+    real = html.render_version_page
+
+    def slow(*args: object, **kwargs: object) -> object:
+        time.sleep(0.4)
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(html, "render_version_page", slow)
+    CACHE._pages.clear()  # every request below needs a draw
+    statuses: list[int] = []
+    retry: list[str | None] = []
+
+    def ask(version: int) -> None:
+        resp = client.get(f"/profiles/{OUSTER}/{version}/report")
+        statuses.append(resp.status_code)
+        retry.append(resp.headers.get("Retry-After"))
+
+    threads = [threading.Thread(target=ask, args=(1 + i % 2,)) for i in range(12)]
+    for t in threads:
+        t.start()
+    time.sleep(0.2)
+    assert client.get("/profiles").status_code == 200
+    drawing = sum(t.is_alive() for t in threads)  # answered before the draws were done
+    for t in threads:
+        t.join()
+    assert drawing > 0
+    assert statuses.count(200) >= reports.MAX_RENDER_WAITERS
+    refused = [r for s, r in zip(statuses, retry, strict=True) if s == 503]
+    assert refused and all(r == "2" for r in refused), statuses
+    assert set(statuses) <= {200, 503}

@@ -18,12 +18,16 @@ import threading
 from collections import OrderedDict
 from typing import Annotated
 
+import anyio
+import anyio.to_thread
 from fastapi import APIRouter, Header, Path
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, Response
 
 from app.api.deps import ServiceDep
 from app.api.headers import REPORT_CSP, html_headers
 from app.api.schemas import error_responses
+from app.errors import Overloaded
 from app.pipeline.segmenter import MODES_FILE, PROFILE_FILE, Q_FILE, REPORT_FILE
 from app.reports.html import VersionPage
 from app.service import LidarSegService
@@ -36,6 +40,12 @@ REPORT_INPUTS = (REPORT_FILE, PROFILE_FILE, MODES_FILE, Q_FILE)
 
 #: Revalidate on every use: the live part changes without the URL changing.
 REPORT_CACHE_CONTROL = "no-cache"
+#: Requests that may wait for a page to be rendered, per worker; more get 503 at once. A page
+#: costs ~1 s of matplotlib, one at a time: rendered in the shared threadpool, 44 clients
+#: cycling through a store's 98 uncached pages held every thread, and GET /profiles and the
+#: admin activation waited 3.6-17 s behind them (audit). They now wait in the event loop,
+#: on a limiter of their own.
+MAX_RENDER_WAITERS = 4
 
 
 class ReportCache:
@@ -59,16 +69,30 @@ class ReportCache:
         sums = service.store.checksums(name, version)  # NotFound for unknown profiles / versions
         return hashlib.sha256(repr(sorted(sums.items())).encode()).hexdigest()
 
-    def page(self, service: LidarSegService, name: str, version: int,
-             digest: str | None = None) -> VersionPage:
-        """The cached part of the page of ``name`` version ``version``."""
-        store = service.store
-        digest = digest or self.digest(service, name, version)
-        key = (str(store.root.resolve()), name, version, digest)
+    @staticmethod
+    def _key(service: LidarSegService, name: str, version: int,
+             digest: str) -> tuple[str, str, int, str]:
+        return (str(service.store.root.resolve()), name, version, digest)
+
+    def cached(self, service: LidarSegService, name: str, version: int,
+               digest: str) -> VersionPage | None:
+        """The cached part of the page when it is rendered already, else None."""
+        key = self._key(service, name, version, digest)
         with self._lock:
             if key in self._pages:
                 self._pages.move_to_end(key)
                 return self._pages[key]
+        return None
+
+    def page(self, service: LidarSegService, name: str, version: int,
+             digest: str | None = None) -> VersionPage:
+        """The cached part of the page of ``name`` version ``version`` (rendered if needed)."""
+        store = service.store
+        digest = digest or self.digest(service, name, version)
+        key = self._key(service, name, version, digest)
+        found = self.cached(service, name, version, digest)
+        if found is not None:
+            return found
         with self._render_lock:  # concurrent first requests render once
             with self._lock:
                 if key in self._pages:
@@ -89,6 +113,33 @@ class ReportCache:
 
 #: One cache per worker process.
 CACHE = ReportCache()
+#: Renders running or waiting in this worker (the event loop's thread only changes it).
+_waiting = 0
+_limiter: anyio.CapacityLimiter | None = None
+
+
+async def _rendered(service: LidarSegService, name: str, version: int,
+                    digest: str) -> VersionPage:
+    """The page rendered on a one-thread limiter of its own (see MAX_RENDER_WAITERS)."""
+    global _waiting, _limiter
+    if _waiting >= MAX_RENDER_WAITERS:
+        raise Overloaded(f"{_waiting} report pages are being drawn in this worker; retry in "
+                         "a few seconds (pages already drawn are answered at once)", 2)
+    if _limiter is None:
+        _limiter = anyio.CapacityLimiter(1)
+    _waiting += 1
+    try:
+        return await anyio.to_thread.run_sync(CACHE.page, service, name, version, digest,
+                                              limiter=_limiter)
+    finally:
+        _waiting -= 1
+
+
+def _live(service: LidarSegService, name: str,
+          version: int) -> tuple[str, int | None, list[int]]:
+    """(the version's digest, the ACTIVE version, every version): store reads."""
+    return (CACHE.digest(service, name, version), service.store.active_version(name),
+            service.store.versions(name))
 
 
 def _etag(digest: str, active: int | None, versions: list[int]) -> str:
@@ -116,22 +167,19 @@ def _matches(if_none_match: str | None, etag: str) -> bool:
         **error_responses(404, 422, 503),
     },
 )
-def report_page(
+async def report_page(
     name: Annotated[str, Path(description="profile name, e.g. ouster-os1-64")],
     version: Annotated[str, Path(description="positive integer")],
     service: ServiceDep,
     if_none_match: Annotated[str | None, Header(include_in_schema=False)] = None,
 ) -> Response:
-    # A sync route: FastAPI runs it in the threadpool, so rendering never blocks the event loop.
     v = parse_version(version)
-    digest = CACHE.digest(service, name, v)
     # Live: read on every request (ACTIVE and the version folders), after the version exists.
-    active = service.store.active_version(name)
-    versions = service.store.versions(name)
+    digest, active, versions = await run_in_threadpool(_live, service, name, v)
     etag = _etag(digest, active, versions)
     headers = {**html_headers(REPORT_CSP, REPORT_CACHE_CONTROL), "ETag": etag}
     if _matches(if_none_match, etag):
         return Response(status_code=304, headers=headers)
-    page = CACHE.page(service, name, v, digest)
+    page = CACHE.cached(service, name, v, digest) or await _rendered(service, name, v, digest)
     html = page.with_live(active=active == v, active_version=active, versions=versions)
     return HTMLResponse(html, headers=headers)
