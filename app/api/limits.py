@@ -69,6 +69,24 @@ def unsupported_encoding(value: str | None, allowed: tuple[str, ...] = ("identit
     return None
 
 
+#: Headers a request may carry once only (lower case, as ASGI gives them). Two Content-Type
+#: headers were accepted, the first one winning: the same npy body was 4 points or 12 garbage
+#: ones depending on their order, and a proxy taking the last one disagreed (audit).
+SINGLE_VALUED = frozenset({b"host", b"content-type", b"content-length", b"authorization",
+                           b"x-deadline-ms", b"expect"})
+
+
+def repeated_header(raw: list[tuple[bytes, bytes]]) -> str | None:
+    """The name of the first single-valued header that ``raw`` (ASGI headers) repeats."""
+    seen: set[bytes] = set()
+    for name, _ in raw:
+        if name in SINGLE_VALUED:
+            if name in seen:
+                return name.decode("latin-1").title()
+            seen.add(name)
+    return None
+
+
 class BodyLimitMiddleware:
     """Refuse request bodies larger than ``max_body_bytes`` with 413 ``{"error": ...}``."""
 
@@ -83,6 +101,15 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         limit = self.max_body_bytes
+        repeated = repeated_header(scope["headers"])
+        if repeated is not None:
+            count_error("bad_request")
+            await send_json_error(
+                send, 400,
+                f"the request has more than one {repeated} header; send it once (a proxy and "
+                "this service could otherwise read different values)",
+            )
+            return
         headers = Headers(scope=scope)
         coding = unsupported_encoding(",".join(headers.getlist("content-encoding")))
         # A transfer coding before "chunked" (e.g. "gzip, chunked") is a compressed body too:

@@ -103,3 +103,24 @@ def test_describe_bytes() -> None:
     assert describe_bytes(1536) == "1.5 KiB"
     assert describe_bytes(100) == "100 bytes"
     assert describe_bytes(3 << 30) == "3 GiB"
+
+
+def test_a_repeated_single_valued_header_is_a_400() -> None:
+    """Two Content-Type headers: the first won, so the same body was read as npy or as
+    float rows depending on their order (audit)."""
+    app = BodyLimitMiddleware(_read_all, max_body_bytes=100)
+    for name in (b"content-type", b"authorization", b"x-deadline-ms", b"host"):
+        sent, calls = _run(app, [(name, b"a"), (b"accept", b"*/*"), (name, b"b")], [b"x"])
+        assert calls == 0 and sent[0]["status"] == 400, name
+        assert json.loads(sent[1]["body"])["error"].startswith(
+            f"the request has more than one {name.decode().title()} header")
+    # headers that may repeat still do
+    sent, _ = _run(app, [(b"accept", b"a"), (b"accept", b"b"), (b"content-type", b"x")], [b"x"])
+    assert sent[0]["status"] == 200
+
+
+def test_a_repeated_content_type_over_http(store_dir: Path) -> None:
+    with TestClient(create_app(make_settings(store_dir))) as c:
+        resp = c.post("/segment", content=b"\0" * 32, headers=[
+            ("Content-Type", "application/x-npy"), ("Content-Type", "application/octet-stream")])
+    assert_error(resp, 400, contains="more than one Content-Type header")
