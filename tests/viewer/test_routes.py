@@ -72,6 +72,19 @@ def test_the_page_and_every_asset_it_loads_are_served(client: TestClient) -> Non
         assert resp.status_code == 404 and "create_app" not in resp.text, raw
 
 
+@pytest.mark.parametrize("value", ["bytes=abc", "bytes=5-1", "items=0-1", "bytes=99999999-",
+                                   "bytes=0-10"])
+@pytest.mark.parametrize("path", ["/", "/static/viewer.js"])
+def test_the_page_and_its_assets_are_always_sent_whole(client: TestClient, path: str,
+                                                      value: str) -> None:
+    """Starlette answered a Range it could not parse with a plain-text 400 and one past the
+    end with an empty 416 (audit); RFC 9110 lets a server ignore Range."""
+    whole = client.get(path)
+    resp = client.get(path, headers={"Range": value})
+    assert resp.status_code == 200 and resp.content == whole.content
+    assert resp.headers["x-content-type-options"] == "nosniff"
+
+
 def test_assets_use_nothing_from_the_network() -> None:
     for path in STATIC_DIR.iterdir():
         text = path.read_text()

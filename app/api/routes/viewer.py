@@ -13,10 +13,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
-from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.responses import Response
-from starlette.types import Scope
+from starlette.types import Receive, Scope, Send
 
 from app.api.headers import NOSNIFF, VIEWER_CSP, html_headers
 from app.reports.ontology import ontology_json
@@ -27,17 +26,17 @@ STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 router = APIRouter(tags=["viewer"])
 
 
-@router.api_route("/", methods=["GET", "HEAD"], include_in_schema=False)
+@router.get("/", include_in_schema=False)
 def index(
     renderer: Annotated[str | None, Query(
         include_in_schema=False,
         description="read by the page's script (app/static/viewer.js), not here")] = None,
-) -> FileResponse:
+) -> Response:
     """The viewer page (``?renderer=`` is the page script's: declared so that the query check,
-    app/api/query.py, knows it)."""
+    app/api/query.py, knows it). Sent whole, whatever ``Range`` asks (see _WholeFiles)."""
     # no-cache: the page is tiny and must follow the assets of the running version.
-    return FileResponse(STATIC_DIR / "index.html", media_type="text/html",
-                        headers=html_headers(VIEWER_CSP, "no-cache"))
+    return Response((STATIC_DIR / "index.html").read_bytes(), media_type="text/html",
+                    headers=html_headers(VIEWER_CSP, "no-cache"))
 
 
 @router.get("/viewer/ontology", summary="RELLIS-3D class ids, names and colours (RGB 0-255)")
@@ -47,7 +46,18 @@ def ontology() -> dict[str, Any]:
 
 class _NoSniffStaticFiles(StaticFiles):
     """Static files with ``X-Content-Type-Options: nosniff``: a module script or stylesheet is
-    used only when served with its own type."""
+    used only when served with its own type; always sent whole.
+
+    Starlette answers a ``Range`` it cannot parse (``bytes=abc``, ``items=0-1``) with a
+    plain-text 400 and one past the end with an empty 416, outside the JSON error contract;
+    RFC 9110 lets a server ignore ``Range``, and these files are a few KiB, so it is dropped.
+    """
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            scope = {**scope, "headers": [(k, v) for k, v in scope["headers"]
+                                          if k not in (b"range", b"if-range")]}
+        await super().__call__(scope, receive, send)
 
     async def get_response(self, path: str, scope: Scope) -> Response:
         response = await super().get_response(path, scope)
