@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.errors import LidarSegError, NotFound, NotReady
+from app.errors import LidarSegError, NotFound, NotReady, Overloaded
 from app.formats._common import quoted
 from app.pipeline.segmenter import Segmenter
 from app.scan import Scan
@@ -104,6 +104,12 @@ class ProfileRegistry:
             return seg
         if name in self._errors:
             raise NotReady(f"profile {name!r} has no loadable active version yet")
+        if self.store.has_profile(name):
+            # Registered (or first activated) through another worker or process, whose change
+            # this worker picks up within LIDARSEG_RELOAD_INTERVAL_S: not the client's fault,
+            # so no 404 (with 2 workers, half the scans sent just after a 201 got one).
+            raise Overloaded(f"profile {name!r} is not loaded in this worker yet (it was just "
+                             "registered or activated elsewhere); retry in a second", 1)
         raise NotFound(
             f"unknown sensor profile {quoted(name)}; known: {', '.join(self.names()) or 'none'}"
         )

@@ -139,3 +139,22 @@ def test_activate_then_roll_back(
     assert store.active_version(VELODYNE) == 2
     resp = client.post(f"/profiles/{VELODYNE}/activate", params={"version": "1"}, headers=admin)
     assert resp.json() == {"name": VELODYNE, "active": 1, "serving": 1}
+
+
+def test_a_profile_another_worker_just_registered_is_a_503_not_a_404(store_dir: Path) -> None:
+    """With 2 workers, scans sent just after a 201 registration through the other worker got
+    404 "unknown sensor profile" until this worker's reload (audit): not the client's fault."""
+    from app.main import create_app
+    from tests.api.helpers import make_settings
+
+    root = store_dir  # a copy per test
+    with TestClient(create_app(make_settings(root, reload_interval_s=3600))) as c:
+        store = ModelStore(root)
+        files = store.verify(OUSTER, store.active_version(OUSTER) or 1)
+        store.publish("twin", files, activate=True, new_profile=True)  # "another worker"
+        resp = c.post("/segment?sensor=twin", content=b"\0" * 16,
+                      headers={"Content-Type": "application/octet-stream"})
+        assert_error(resp, 503, contains="'twin' is not loaded in this worker yet")
+        assert resp.headers["Retry-After"] == "1"
+        assert_error(c.post("/segment?sensor=nope", content=b"\0" * 16,
+                            headers={"Content-Type": "application/octet-stream"}), 404)
