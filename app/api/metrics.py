@@ -191,7 +191,10 @@ class ObservabilityMiddleware:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = int(message["status"])
-                MutableHeaders(scope=message)["X-Request-ID"] = rid
+                headers = MutableHeaders(scope=message)
+                headers["X-Request-ID"] = rid
+                # Every answer's type is the declared one, JSON errors included (audit).
+                headers["X-Content-Type-Options"] = "nosniff"
             await send(message)
 
         try:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -86,6 +87,7 @@ def sensor_info(metadata: str | bytes | Mapping[str, Any]) -> Any:
         raise InvalidParameter("the Ouster metadata must be a JSON object")
     _check_prod_line(parsed)  # the specific sentence first
     check_strings(parsed, "Ouster metadata")
+    _check_prod_line(parsed, characters=True)
     try:
         return _sdk().SensorInfo(text)
     except Exception as exc:  # ouster-sdk raises RuntimeError / ValueError with its findings
@@ -94,12 +96,16 @@ def sensor_info(metadata: str | bytes | Mapping[str, Any]) -> Any:
         ) from exc
 
 
-def _check_prod_line(doc: dict[str, Any]) -> None:
+#: What Ouster product lines are made of ("OS-1-64", "OS-0-32-U1", "OS-1-16-A0").
+_PROD_LINE = re.compile(r"[A-Za-z0-9 ._/+-]*")
+
+
+def _check_prod_line(doc: dict[str, Any], *, characters: bool = False) -> None:
     """InvalidParameter when the metadata's ``prod_line`` (top level in legacy metadata, in
-    ``sensor_info`` otherwise) is longer than a model name may be. Checked before ouster-sdk
-    sees it: SensorInfo matches it natively and a long one overflows the stack (measured with
-    ouster-sdk in this venv: 5,000 characters parse, 30,000 end the process with SIGSEGV, in
-    the worker that reads it)."""
+    ``sensor_info`` otherwise) is longer than a model name may be, or (``characters``) holds
+    characters no product line has. Checked before ouster-sdk sees it: SensorInfo matches it
+    natively and a long one overflows the stack (measured with ouster-sdk in this venv: 5,000
+    characters parse, 30,000 end the process with SIGSEGV, in the worker that reads it)."""
     info = doc.get("sensor_info")
     for holder in (doc, info if isinstance(info, dict) else {}):
         line = holder.get("prod_line")
@@ -107,6 +113,13 @@ def _check_prod_line(doc: dict[str, Any]) -> None:
             raise InvalidParameter(
                 f"the Ouster metadata's prod_line has {len(line)} characters; a product line "
                 f"has at most {MAX_MODEL_CHARS} (e.g. OS-1-64)"
+            )
+        if characters and isinstance(line, str) and not _PROD_LINE.fullmatch(line):
+            # It becomes the profile's model name, shown in answers and report pages: markup
+            # (escaped there, but stored and echoed) is no product line (audit).
+            raise InvalidParameter(
+                f"the Ouster metadata's prod_line {line[:40]!a} is no product line (letters, "
+                "digits, spaces and . _ / + - only, e.g. OS-1-64)"
             )
 
 

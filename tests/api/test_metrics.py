@@ -101,6 +101,14 @@ def test_request_id_is_echoed_or_generated(client: TestClient) -> None:
     assert len(hostile.headers["X-Request-ID"]) == 32
 
 
+def test_every_answer_says_nosniff(client: TestClient) -> None:
+    """JSON answers and errors carried no X-Content-Type-Options (audit); the HTML pages did."""
+    for resp in (client.get("/healthz"), client.get("/no/such"), client.get("/metrics"),
+                 client.post("/segment", content=b"x", headers={"Content-Type": "text/plain"}),
+                 client.get("/static/viewer.js")):
+        assert resp.headers.get_list("X-Content-Type-Options") == ["nosniff"], resp.url
+
+
 def test_request_id_validation() -> None:
     from starlette.datastructures import Headers
 

@@ -126,6 +126,14 @@ def test_a_prod_line_too_long_for_a_model_name_is_one_sentence() -> None:
     assert "prod_line has 208 characters" in _one_sentence(doc)
 
 
+@pytest.mark.parametrize("line", ["OS-1-128<script>alert(1)</script>", "OS-1-128\"'><img>"])
+def test_markup_in_the_prod_line_is_refused(line: str) -> None:
+    """It becomes the profile's model name; a registration with it was a 201 (audit)."""
+    doc = _meta()
+    doc["prod_line"] = line
+    assert "is no product line (letters, digits" in _one_sentence(doc)
+
+
 @pytest.mark.parametrize("where", ["prod_line", "image_rev"])
 def test_control_characters_in_a_string_are_refused(where: str) -> None:
     doc = _meta()
