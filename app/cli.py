@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -150,17 +151,29 @@ def _scan_files(target: Path) -> list[Path]:
 
 # ------------------------------------------------------------------ commands
 def cmd_serve(args: argparse.Namespace) -> int:
+    os.environ["LIDARSEG_STORE"] = str(_store(args.store).resolve())
+    # The workers share the machine's cores: each sizes its pipeline slots from this.
+    os.environ["LIDARSEG_SERVER_WORKERS"] = str(max(1, args.workers))
+    metrics_dir = None
+    if args.workers > 1 and "PROMETHEUS_MULTIPROC_DIR" not in os.environ:
+        # Each worker writes its metrics here; /metrics aggregates them (prometheus-client).
+        # Removed when the server stops (one folder was left in /tmp per start).
+        metrics_dir = tempfile.mkdtemp(prefix="lidarseg-metrics-")
+        os.environ["PROMETHEUS_MULTIPROC_DIR"] = metrics_dir
+    try:
+        _run_uvicorn(args)
+    finally:
+        if metrics_dir is not None:
+            shutil.rmtree(metrics_dir, ignore_errors=True)
+    return 0
+
+
+def _run_uvicorn(args: argparse.Namespace) -> None:
     import uvicorn
 
     from app.api.protocol import LimitedHttpToolsProtocol
     from app.logs import uvicorn_log_config
 
-    os.environ["LIDARSEG_STORE"] = str(_store(args.store).resolve())
-    # The workers share the machine's cores: each sizes its pipeline slots from this.
-    os.environ["LIDARSEG_SERVER_WORKERS"] = str(max(1, args.workers))
-    if args.workers > 1 and "PROMETHEUS_MULTIPROC_DIR" not in os.environ:
-        # Each worker writes its metrics here; /metrics aggregates them (prometheus-client).
-        os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="lidarseg-metrics-")
     settings = Settings()
     uvicorn.run(
         "app.main:app_factory",
@@ -181,7 +194,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
         # children with it), well inside an orchestrator's grace period.
         timeout_graceful_shutdown=max(1, math.ceil(settings.graceful_shutdown_s)),
     )
-    return 0
 
 
 def _client_error(exc: Exception) -> LidarSegError:

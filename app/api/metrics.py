@@ -56,12 +56,14 @@ REQUEST_DURATION = Histogram(
 )
 POINTS = Counter("lidarseg_points_total", "Points segmented, by profile.", ["profile"])
 ERRORS = Counter("lidarseg_errors_total", "Error responses, by kind of error.", ["kind"])
-# "max" across workers: during a roll-out a version is reported as long as one worker serves it.
+# "max" across the live workers: during a roll-out a version is reported as long as one worker
+# serves it. Live, and the files of dead workers dropped at scrape time (render): with "max", a
+# SIGKILLed worker's last values stayed for good, and a rolled-back version showed as served.
 PROFILE_INFO = Gauge(
     "lidarseg_profile_info",
     "1 for the profile version this server serves, 0 for one it served before.",
     ["profile", "version"],
-    multiprocess_mode="max",
+    multiprocess_mode="livemax",
 )
 STAGE_SECONDS = Histogram(
     "lidarseg_stage_seconds",
@@ -106,9 +108,32 @@ def render() -> tuple[bytes, str]:
     path = multiprocess_dir()
     if path is None:
         return generate_latest(REGISTRY), CONTENT_TYPE_LATEST
+    forget_dead_workers(path)
     registry = CollectorRegistry()
     prom_multiprocess.MultiProcessCollector(registry, path=path)
     return generate_latest(registry), CONTENT_TYPE_LATEST
+
+
+_LIVE_FILE = re.compile(r"gauge_live[a-z]+_(\d+)\.db")
+
+
+def forget_dead_workers(path: str) -> None:
+    """Drop the live-gauge files of worker processes that are gone (killed, restarted by
+    uvicorn): nothing else calls prometheus-client's ``mark_process_dead`` for them."""
+    for name in os.listdir(path):
+        found = _LIVE_FILE.fullmatch(name)
+        if found is not None and not _alive(int(found.group(1))):
+            prom_multiprocess.mark_process_dead(int(found.group(1)), path)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process: alive
+    return True
 
 
 def show_profiles(serving: Mapping[str, int | None]) -> None:

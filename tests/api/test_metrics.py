@@ -152,3 +152,30 @@ def test_multiprocess_mode_aggregates_workers(tmp_path: Path) -> None:
     got = {(s.name, frozenset(s.labels.items())): s.value
            for fam in text_string_to_metric_families(out) for s in fam.samples}
     assert got[("lidarseg_points_total", frozenset({("profile", "mp-test")}))] == 12.0
+
+
+def test_a_dead_workers_profile_version_leaves_the_metrics(tmp_path: Path) -> None:
+    """With --workers 2, a SIGKILLed worker's lidarseg_profile_info stayed at 1 for the
+    version it served, on every scrape, after that version was rolled back (audit)."""
+    import subprocess
+    import sys
+
+    from prometheus_client import CollectorRegistry, generate_latest
+    from prometheus_client import multiprocess as prom_multiprocess
+
+    from app.api.metrics import forget_dead_workers
+
+    code = ("from app.api.metrics import show_profiles\n"
+            "show_profiles({'ouster-os1-64': 2})\n")
+    env = {**os.environ, "PROMETHEUS_MULTIPROC_DIR": str(tmp_path)}
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=REPO, timeout=120)
+
+    def scrape() -> str:
+        registry = CollectorRegistry()
+        prom_multiprocess.MultiProcessCollector(registry, path=str(tmp_path))
+        return generate_latest(registry).decode()
+
+    shown = 'lidarseg_profile_info{profile="ouster-os1-64",version="2"} 1.0'
+    assert shown in scrape()  # the worker is gone, its file is not
+    forget_dead_workers(str(tmp_path))
+    assert shown not in scrape()

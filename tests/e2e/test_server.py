@@ -179,6 +179,23 @@ def two_workers(e2e_store_template: tuple[Path, bool],
         stop_server(srv)
 
 
+def test_the_workers_metrics_folder_is_removed_when_the_server_stops(
+        e2e_store_template: tuple[Path, bool], tmp_path: Path) -> None:
+    """lidarseg serve --workers 2 made a PROMETHEUS_MULTIPROC_DIR per start and left it."""
+    import psutil
+
+    srv = start_server(e2e_store_template, tmp_path, workers=2)
+    try:
+        workers = psutil.Process(srv.proc.pid).children(recursive=True)
+        folders = {p.environ().get("PROMETHEUS_MULTIPROC_DIR") for p in workers} - {None}
+        assert len(folders) == 1
+        folder = Path(str(folders.pop()))
+        assert folder.is_dir() and any(folder.iterdir())  # the workers' metric files
+    finally:
+        stop_server(srv)
+    assert not folder.exists()
+
+
 def test_two_workers_follow_activation_and_share_metrics(two_workers: Server) -> None:
     url = two_workers.url
     sim = simulate(default_scene(), rows=64, cols=512, gain=OUSTER_LIKE_GAIN, quantize=True)
