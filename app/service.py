@@ -46,7 +46,7 @@ from app.pipeline.segmenter import (
     SegmentResult,
 )
 from app.profiles import EgoBox, SensorProfile
-from app.registry import ProfileRegistry
+from app.registry import ProfileRegistry, ProfileState
 from app.scan import (
     IntensityEvidence,
     Scan,
@@ -428,12 +428,17 @@ class LidarSegService:
                 f"version {version} of {name!r} cannot be activated: {exc}; the active version "
                 "is unchanged"
             ) from exc
-        # One activation at a time in this process: the answer is this request's own change
-        # (concurrent ones answered {"active": 1, "serving": 2}, another's write read back).
-        with self._activation:
-            self.store.set_active(name, version)
+        # One activation at a time in this process, and the registry refreshed under the
+        # store's lock of the profile: the answer is this request's own change (concurrent
+        # ones answered {"active": 1, "serving": 2}, another's write read back: within one
+        # process, then across workers, 2 of 48).
+        def refreshed() -> ProfileState:
             self.registry.refresh()
-            st = self.registry.state(name)
+            return self.registry.state(name)
+
+        with self._activation:
+            st = self.store.set_active(name, version, then=refreshed)
+        assert st is not None
         return {"name": name, "active": st.active, "serving": st.loaded}
 
     # ------------------------------------------------------------- onboarding

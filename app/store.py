@@ -26,8 +26,9 @@ import re
 import shutil
 import time
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
+from typing import TypeVar
 
 from app.errors import Conflict, InvalidParameter, ModelLoadError, NotFound, StoreWriteError
 from app.formats._common import quoted
@@ -37,6 +38,7 @@ FILE_NAME = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,62}$")
 CHECKSUMS = "checksums.json"
 ACTIVE = "ACTIVE"
 _TMP_PREFIX = ".tmp-"
+T = TypeVar("T")
 
 
 def _fsync_dir(path: Path) -> None:
@@ -242,11 +244,15 @@ class ModelStore:
                 self._write_active(pdir, version)
             return version
 
-    def set_active(self, name: str, version: int) -> None:
-        """Make an existing, checksum-valid version ACTIVE (atomic replace)."""
+    def set_active(self, name: str, version: int,
+                   then: Callable[[], T] | None = None) -> T | None:
+        """Make an existing, checksum-valid version ACTIVE (atomic replace); ``then()``, when
+        given, runs before the profile's lock is released and its result is returned: what it
+        reads of ACTIVE is this write, whatever other processes activate meanwhile."""
         self.verify(name, version)
         with self.lock(name):
             self._write_active(self._profile_dir(name), parse_version(version))
+            return then() if then is not None else None
 
     def _write_active(self, pdir: Path, version: int) -> None:
         tmp = pdir / f"{_TMP_PREFIX}{ACTIVE}-{uuid.uuid4().hex}"

@@ -158,3 +158,37 @@ def test_a_profile_another_worker_just_registered_is_a_503_not_a_404(store_dir: 
         assert resp.headers["Retry-After"] == "1"
         assert_error(c.post("/segment?sensor=nope", content=b"\0" * 16,
                             headers={"Content-Type": "application/octet-stream"}), 404)
+
+
+def test_activations_through_two_workers_answer_their_own_write(
+        store_dir: Path, admin: dict[str, str]) -> None:
+    """Two apps on one store stand for two workers: each activation's answer is the version
+    it activated (across workers, 2 of 48 concurrent ones answered another's write: the lock
+    that serialises activations is per process; the store's flock now covers the read-back)."""
+    import threading
+
+    from app.main import create_app
+    from tests.api.helpers import make_settings
+
+    store = ModelStore(store_dir)
+    files = store.verify(VELODYNE, 1)
+    files.pop("checksums.json", None)
+    assert store.publish(VELODYNE, files) == 2
+    wrong: list[tuple[int, dict[str, object]]] = []
+    with TestClient(create_app(make_settings(store_dir))) as a, \
+            TestClient(create_app(make_settings(store_dir))) as b:
+
+        def activate(c: TestClient, version: int) -> None:
+            for _ in range(40):
+                got = c.post(f"/profiles/{VELODYNE}/activate", params={"version": version},
+                             headers=admin).json()
+                if got["active"] != version or got["serving"] != version:
+                    wrong.append((version, got))
+
+        threads = [threading.Thread(target=activate, args=(c, v))
+                   for c in (a, b) for v in (1, 2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert wrong == []
