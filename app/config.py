@@ -48,6 +48,9 @@ class Settings(BaseSettings):
     scan_cpu_budget_s: float = Field(1.5, gt=0)
     #: A pipeline child whose resident memory exceeds this after a scan is replaced (MiB).
     slot_max_rss_mib: float = Field(1024.0, gt=0)
+    #: Refits (/calibrate, POST /profiles with paired scans) at once per worker, each in a
+    #: child process of its own; one more gets 503 with Retry-After at once.
+    max_refits: int = Field(2, ge=1, le=64)
 
     # ---------------------------------------------------------------- connections
     #: Request head (request line + headers) limits: bytes and header lines.

@@ -208,15 +208,22 @@ async def _refit(
     ontology: str = "rellis",
 ) -> SafeJSONResponse:
     """Read the uploads, decode and fit them in a child process (:mod:`app.api.refits`),
-    publish the new version, answer 201."""
+    publish the new version, answer 201. 503 at once when LIDARSEG_MAX_REFITS refits already
+    run in this worker; a client that leaves before the fit is done gets nothing published
+    (its child is killed)."""
     names = Q_PARTS if kind == "q" else MODE_PARTS
-    raw = await _read_raw(request, service, sensor, names)
-    bases = await run_in_threadpool(service.refit_bases, kind, sensor)
-    job = RefitJob(kind, bases, raw, names, service.settings.max_points, ontology,
-                   str(getattr(request.state, "request_id", "") or ""))
-    fitted = await refits.refit(service.settings, job)
-    body = await run_in_threadpool(
-        functools.partial(service.publish_refit, kind, sensor, fitted, activate=activate))
+    request_id = str(getattr(request.state, "request_id", "") or "")
+    with refits.slot(service.settings):
+        raw = await _read_raw(request, service, sensor, names)
+        bases = await run_in_threadpool(service.refit_bases, kind, sensor)
+        job = RefitJob(kind, bases, raw, names, service.settings.max_points, ontology,
+                       request_id)
+        try:
+            fitted = await refits.refit(service.settings, job, request.receive)
+        except refits.RefitAbandoned as exc:
+            return refits.abandoned_response(request_id, exc)
+        body = await run_in_threadpool(
+            functools.partial(service.publish_refit, kind, sensor, fitted, activate=activate))
     _after_publish(service)
     return SafeJSONResponse(body, status_code=201)
 

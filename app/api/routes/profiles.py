@@ -13,9 +13,10 @@ outside the model store (``..``, ``%2F``, ``1.5``, ``-1`` are all refused with 4
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 from fastapi import APIRouter, Path, Query, Request
 from starlette.concurrency import run_in_threadpool
@@ -148,21 +149,30 @@ _REGISTRATION_PARTS = multipart_request_body(("metadata", *Q_PARTS))["requestBod
              responses=error_responses(400, 401, 403, 409, 413, 415, 422, 503, 507))
 async def create_profile(request: Request, service: ServiceDep) -> dict[str, Any]:
     raw: list[list[RawPart]] = []
-    if media_type_of(request.headers.get("content-type")) == "multipart/form-data":
-        doc, raw = await _registration_with_pairs(request, service)
-    else:
-        doc = await _registration(request)
-    plan = await run_in_threadpool(functools.partial(
-        service.plan_profile, doc["name"], doc["from"],
-        ouster_metadata=doc.get("ouster_metadata"),
-        velodyne_calibration=doc.get("velodyne_calibration"), with_pairs=bool(raw)))
-    if raw:
-        job = ProfileJob(plan, raw, Q_PARTS, service.settings.max_points,
-                         str(getattr(request.state, "request_id", "") or ""))
-        files, report = await refits.register(service.settings, job)
-    else:
-        files, report = await run_in_threadpool(fit_profile, plan)
-    result = await run_in_threadpool(service.publish_profile, plan, files, report)
+    multipart = media_type_of(request.headers.get("content-type")) == "multipart/form-data"
+    # Paired scans are fitted in a refit child: one of the worker's refit places (503 at once
+    # beyond them), and nothing is registered when the client leaves before the fit is done.
+    with refits.slot(service.settings) if multipart else contextlib.nullcontext():
+        if multipart:
+            doc, raw = await _registration_with_pairs(request, service)
+        else:
+            doc = await _registration(request)
+        plan = await run_in_threadpool(functools.partial(
+            service.plan_profile, doc["name"], doc["from"],
+            ouster_metadata=doc.get("ouster_metadata"),
+            velodyne_calibration=doc.get("velodyne_calibration"), with_pairs=bool(raw)))
+        if raw:
+            request_id = str(getattr(request.state, "request_id", "") or "")
+            job = ProfileJob(plan, raw, Q_PARTS, service.settings.max_points, request_id)
+            try:
+                files, report = await refits.register(service.settings, job, request.receive)
+            except refits.RefitAbandoned as exc:
+                # A Response is sent as it is (FastAPI serialises only other return values).
+                return cast("dict[str, Any]",
+                            refits.abandoned_response(request_id, exc, "registration"))
+        else:
+            files, report = await run_in_threadpool(fit_profile, plan)
+        result = await run_in_threadpool(service.publish_profile, plan, files, report)
     show_profiles({n: s.version for n, s in service.registry.serving().items()})
     return result
 
