@@ -116,8 +116,8 @@ def _json_or_none(resp: httpx.Response) -> Any:
         return None
 
 
-def _error_message(resp: httpx.Response) -> str:
-    body = _json_or_none(resp)
+def _error_message(resp: httpx.Response, body: Any) -> str:
+    """The error sentence of an answer whose parsed JSON is ``body`` (None: not JSON)."""
     if isinstance(body, dict) and isinstance(body.get("error"), str):
         message: str = body["error"]
     else:
@@ -127,15 +127,15 @@ def _error_message(resp: httpx.Response) -> str:
     return message
 
 
-def _candidates(resp: httpx.Response) -> list[dict[str, Any]]:
-    body = _json_or_none(resp)
+def _candidates(body: Any) -> list[dict[str, Any]]:
     found = body.get("candidates") if isinstance(body, dict) else None
     return [c for c in found if isinstance(c, dict)] if isinstance(found, list) else []
 
 
 def _check(resp: httpx.Response, *, ok: tuple[int, ...] = ()) -> httpx.Response:
     if resp.status_code >= 400 and resp.status_code not in ok:
-        raise LidarSegHTTPError(resp.status_code, _error_message(resp), _candidates(resp))
+        body = _json_or_none(resp)  # once: a hostile answer may nest deep
+        raise LidarSegHTTPError(resp.status_code, _error_message(resp, body), _candidates(body))
     return resp
 
 

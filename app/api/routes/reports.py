@@ -77,7 +77,9 @@ class ReportCache:
     def cached(self, service: LidarSegService, name: str, version: int,
                digest: str) -> VersionPage | None:
         """The cached part of the page when it is rendered already, else None."""
-        key = self._key(service, name, version, digest)
+        return self._lookup(self._key(service, name, version, digest))
+
+    def _lookup(self, key: tuple[str, str, int, str]) -> VersionPage | None:
         with self._lock:
             if key in self._pages:
                 self._pages.move_to_end(key)
@@ -90,13 +92,13 @@ class ReportCache:
         store = service.store
         digest = digest or self.digest(service, name, version)
         key = self._key(service, name, version, digest)
-        found = self.cached(service, name, version, digest)
+        found = self._lookup(key)
         if found is not None:
             return found
         with self._render_lock:  # concurrent first requests render once
-            with self._lock:
-                if key in self._pages:
-                    return self._pages[key]
+            found = self._lookup(key)
+            if found is not None:
+                return found
             sums = store.checksums(name, version)
             files = {f: store.read_file(name, version, f) for f in REPORT_INPUTS if f in sums}
             # matplotlib is imported on the first report, not at start-up (~0.6 s per worker)
