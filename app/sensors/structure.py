@@ -6,7 +6,8 @@ Routing (:mod:`app.pipeline.routing`) compares this with each profile's
 * **Grid.** A scan whose point count is ``rows x cols`` for a shape some profile declares, or an
   Ouster shape (16/32/64/128 beams x 512/1024/2048/4096 columns), in either order (beam-major
   as ouster-sdk writes, column-major as RELLIS-3D stores), is organised when that order really
-  forms a range image (:func:`app.pipeline.geometry.estimate.grid_is_plausible`). Its rows' median
+  forms a range image (:func:`app.pipeline.geometry.estimate.grid_is_plausible`: one beam per
+  row, the columns in azimuth order through one turn). Its rows' median
   elevations are then measured on every 8th column or so (about 16k points).
 * **Rings.** An unorganised scan with a ``ring`` field (a Velodyne driver's): per-ring median
   elevation of the returns beyond 2 m.

@@ -10,7 +10,7 @@ import pytest
 from app.pipeline.geometry import grid_is_plausible
 from app.pipeline.geometry.estimate import grid_sample, rows_form_image
 from app.pipeline.geometry.stagger import _row_medians
-from app.pipeline.kernels.checks import row_elevation_medians
+from app.pipeline.kernels.checks import row_elevation_medians, sweep_coherence
 from app.scan import Grid
 from tests.conftest import RELLIS_OS1_SCAN
 from tests.simulator import default_scene, simulate
@@ -137,3 +137,41 @@ def test_row_elevations_equal_the_numpy_form() -> None:
         dark = np.zeros_like(x)
         dark[0] = (10, 0, 1)  # one return: no row has two
         assert np.isnan(row_elevations(dark, Grid(64, 2048, "column-major"))).all()
+
+
+def test_sweep_coherence_equals_the_numpy_form() -> None:
+    """The compiled sweep against the same sums in numpy complex arithmetic, on scans in and
+    out of column order, with NaN, infinite and near points among the samples."""
+    from app.pipeline.geometry.estimate import _SWEEP_MIN_RANGE_M, _column_angles
+
+    def numpy_form(xyz: F32, grid: Grid) -> tuple[float, int]:
+        stride = max(1, grid.cols // 128)
+        img = grid.to_image(np.asarray(xyz))[:, ::stride].astype(np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):
+            z = img[..., 0] + 1j * img[..., 1]
+            mag = np.abs(z)
+            use = np.isfinite(mag) & (mag > _SWEEP_MIN_RANGE_M)
+        u = z[use] / mag[use]
+        phi = 2 * np.pi * np.arange(0, grid.cols, stride) / grid.cols
+        turn = np.broadcast_to(np.exp(1j * phi), use.shape)[use]
+        n = int(use.sum())
+        return max(abs((u * turn).sum()), abs((u / turn).sum())) / n, n
+
+    g = np.random.default_rng(5)
+    for name, xyz in scans():
+        x = xyz.copy()
+        x[g.choice(len(x), 2000)] = np.nan
+        x[g.choice(len(x), 50)] = np.inf
+        x[: len(x) // 5] *= 0.05  # near points: left out
+        for grid in (Grid(64, 2048, "column-major"), Grid(128, 1024, "beam-major")):
+            for label, pts in (("ordered", x), ("permuted", x[g.permutation(len(x))])):
+                got = sweep_coherence(pts, grid_sample(grid), *_column_angles(grid.cols),
+                                      _SWEEP_MIN_RANGE_M)
+                want = numpy_form(pts, grid)
+                assert got[1] == want[1], (name, grid, label)
+                np.testing.assert_allclose(got[0], want[0], rtol=1e-9, err_msg=f"{name} {label}")
+    dark = np.zeros((64 * 2048, 3), np.float32)
+    coherence, n = sweep_coherence(dark, grid_sample(Grid(64, 2048)), *_column_angles(2048), 1.0)
+    assert n == 0 and np.isnan(coherence)
+    with pytest.raises(ValueError, match="one value per sampled column"):
+        sweep_coherence(dark, grid_sample(Grid(64, 2048)), *_column_angles(100), 1.0)

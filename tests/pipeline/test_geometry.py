@@ -10,6 +10,7 @@ import pytest
 from app.errors import BadInput, InvalidParameter
 from app.pipeline.geometry import (
     beam_directions,
+    columns_sweep_one_turn,
     cos_incidence,
     estimate_normals,
     geometric_alpha,
@@ -644,6 +645,36 @@ def test_grid_is_plausible_on_simulated_scans(clean: SimulatedScan) -> None:
     assert grid_is_plausible(with_nan, RELLIS_GRID)
 
 
+def _columns_out_of_order(xyz: np.ndarray, grid: Grid) -> dict[str, tuple[np.ndarray, Grid]]:
+    """The same scan with its columns permuted, in shuffled 64-column blocks, and twice side
+    by side (as one scan of twice the columns)."""
+    rng = np.random.default_rng(0)
+    img = grid.to_image(xyz)
+    blocks = img.reshape(grid.rows, -1, 64, 3)
+    two = Grid(grid.rows, 2 * grid.cols, grid.order)
+    return {
+        "permuted": (grid.to_flat(img[:, rng.permutation(grid.cols)]), grid),
+        "blocks": (grid.to_flat(blocks[:, rng.permutation(blocks.shape[1])].reshape(img.shape)),
+                   grid),
+        "side by side": (two.to_flat(np.concatenate([img, img], axis=1)), two),
+    }
+
+
+def test_columns_out_of_order_form_no_range_image(clean: SimulatedScan) -> None:
+    """Rows of one beam each, but columns that do not sweep one turn: not an image."""
+    stag = simulate(default_scene(), beam_azimuth_deg=STAGGER, noise_range_m=0.03)
+    for scan in (clean, stag):
+        xyz = scan.scan.xyz
+        img = RELLIS_GRID.to_image(xyz)
+        assert columns_sweep_one_turn(xyz, RELLIS_GRID)
+        # Starting the turn at another column is still one turn.
+        rolled = RELLIS_GRID.to_flat(np.roll(img, 700, axis=1))
+        assert grid_is_plausible(rolled, RELLIS_GRID)
+        for name, (bad, grid) in _columns_out_of_order(xyz, RELLIS_GRID).items():
+            assert not columns_sweep_one_turn(bad, grid), name
+            assert not grid_is_plausible(bad, grid), name
+
+
 @pytest.mark.data
 def test_grid_is_plausible_on_the_real_rellis_scan(rellis_os1: tuple) -> None:
     xyz = load_xyz(RELLIS_OS1_SCAN)
@@ -651,6 +682,8 @@ def test_grid_is_plausible_on_the_real_rellis_scan(rellis_os1: tuple) -> None:
     assert not grid_is_plausible(xyz, Grid(64, 2048, "beam-major"))
     assert not grid_is_plausible(xyz, Grid(128, 1024, "column-major"))
     assert not grid_is_plausible(xyz[np.random.default_rng(0).permutation(len(xyz))], RELLIS_GRID)
+    for name, (bad, grid) in _columns_out_of_order(xyz, RELLIS_GRID).items():
+        assert not grid_is_plausible(bad, grid), name
 
 
 @pytest.mark.data

@@ -42,6 +42,30 @@ def test_rellis_scans_route_to_their_profiles(svc: LidarSegService) -> None:
     assert decision.profile == "velodyne-vlp32c"
 
 
+def test_columns_out_of_order_are_no_range_image(svc: LidarSegService) -> None:
+    """The RELLIS scan with its 2,048 columns permuted has the same beams in its rows: it was
+    taken as a 64x2048 range image and labelled from wrong neighbours (20.5 % of its labels
+    differed from the scan in order). Its columns do not sweep one turn, so it is an
+    unorganised OS1-64 scan now: 2.4 % differ, as for its points shuffled one by one. Two
+    copies side by side are no 64x4096 image either."""
+    scan = _scan(RELLIS_OS1_SCAN)
+    ordered, _ = svc.segment(scan, sensor=None, intensity_scale=None)
+    perm = np.random.default_rng(0).permutation(2048)
+    rows = np.arange(len(scan.xyz)).reshape(2048, 64)[perm].ravel()  # column-major: [column, beam]
+    permuted = Scan(scan.xyz[rows], scan.intensity[rows])
+    for sensor in (None, "ouster-os1-64"):
+        result, decision = svc.segment(permuted, sensor=sensor, intensity_scale=None)
+        assert decision.profile == "ouster-os1-64"
+        assert decision.grid is None and not result.features.organised
+        assert "unorganised" in decision.reason or sensor is not None
+        differ = float(np.mean(result.labels != ordered.labels[rows]))
+        assert differ < 0.04, differ
+    twice = Scan(np.concatenate([scan.xyz, scan.xyz]),
+                 np.concatenate([scan.intensity, scan.intensity]))
+    result, decision = svc.segment(twice, sensor="ouster-os1-64", intensity_scale=None)
+    assert decision.grid is None and not result.features.organised
+
+
 def test_os1_64_1024_frame_is_an_os1_64_range_image(svc: LidarSegService) -> None:
     """Beam-major 64 x 1024 (ouster-sdk) although the profile was fitted on column-major."""
     result, decision = svc.segment(_scan(OS1_64_1024), sensor=None, intensity_scale=None)

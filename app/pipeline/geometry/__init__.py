@@ -34,7 +34,11 @@ Every public name is re-exported here, so ``from app.pipeline.geometry import X`
 working.
 """
 
-from app.pipeline.geometry.estimate import estimate_normals, grid_is_plausible
+from app.pipeline.geometry.estimate import (
+    columns_sweep_one_turn,
+    estimate_normals,
+    grid_is_plausible,
+)
 from app.pipeline.geometry.organised import (
     DEFAULT_METHOD,
     PCA_WINDOW,
@@ -82,6 +86,7 @@ __all__ = [
     "PreparedPoints",
     "RingProjection",
     "beam_directions",
+    "columns_sweep_one_turn",
     "cos_incidence",
     "estimate_normals",
     "geometric_alpha",

@@ -79,6 +79,11 @@ _SPREAD_FRACTION = 0.25
 _MIN_ROW_SAMPLES = 4
 #: The first pass of the check looks at every this-many-th row.
 _COARSE_ROW_STEP = 8
+#: The sampled returns' horizontal directions, turned back by one turn's sweep over the
+#: columns, must add up to at least this fraction of their number (:func:`columns_sweep_one_turn`).
+_MIN_SWEEP_COHERENCE = 0.8
+#: Returns nearer than this are left out of the sweep (the beams' origin offsets turn them).
+_SWEEP_MIN_RANGE_M = 1.0
 
 
 @functools.lru_cache(maxsize=32)
@@ -96,7 +101,8 @@ def grid_is_plausible(xyz: F32, grid: Grid) -> bool:
     """Does this flat point order really form ``grid``'s range image?
 
     In a real range image every row is one beam: its elevation ``asin(z / R)`` is nearly
-    constant along the row, and the row medians decrease strictly from the top row down.
+    constant along the row, the row medians decrease strictly from the top row down, and
+    the columns sweep one turn of azimuth in order (:func:`columns_sweep_one_turn`).
     Checked on ~8k sampled points (valid returns only) of rows with at least 4 samples; at
     least a quarter of the rows must have data. Measured: the spread is < 0.1 of the beam
     gap on every real Ouster frame here (RELLIS OS1-64, ouster-sdk OS1-64/OS1-32/OS2-128,
@@ -127,7 +133,50 @@ def grid_is_plausible(xyz: F32, grid: Grid) -> bool:
             return False
     measured = _checks.row_elevation_medians(xyz, grid_sample(grid), med, spread, counts,
                                              0.0, _MIN_ROW_SAMPLES)
-    return measured == grid.rows and rows_form_image(med, spread, counts)
+    return (measured == grid.rows and rows_form_image(med, spread, counts)
+            and columns_sweep_one_turn(xyz, grid))
+
+
+@functools.lru_cache(maxsize=32)
+def _column_angles(cols: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """cos and sin (S,) of 2π c / cols for the columns c that :func:`grid_sample` takes."""
+    phi = 2.0 * np.pi * np.arange(0, cols, max(1, cols // (2 * _SAMPLE_COLS))) / cols
+    out = (np.cos(phi), np.sin(phi))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+def columns_sweep_one_turn(xyz: F32, grid: Grid) -> bool:
+    """Do the grid's columns advance steadily through one turn of azimuth?
+
+    The rows alone cannot tell a range image from one whose columns are out of order: a
+    scan with its columns permuted, or two scans side by side read as one of twice the
+    columns, has the same beams in its rows (and got labels from wrong image neighbours:
+    20.5 % of the RELLIS scan's labels differed with its columns permuted). In a real image
+    the azimuth of column c is ``θ0 + off_r ± 2π c / cols`` (``off_r`` the beam's stagger,
+    within a few degrees), so the sampled returns' horizontal directions turned back by
+    ``∓ 2π c / cols`` all point the same way and add up to nearly their number
+    (:func:`app.pipeline.kernels.checks.sweep_coherence`, ~0.03 ms on the check's ~8k
+    points). Measured: 0.993-1.000 on every real Ouster frame here (RELLIS OS1-64;
+    ouster-sdk OS0-32, OS0-128, OS1-32, OS1-64, OS1-128, OS2-32, OS2-128, staggered and
+    destaggered; pcap and OSF frames, one with 384 of its 1,024 columns); 0.05-0.20 with the
+    columns permuted, 0.24-0.46 with 64-column blocks shuffled, 0.000 for a scan side by
+    side with itself. A scan rolled to start at another column keeps its sweep.
+
+    Args:
+        xyz: (N, 3) float32 metres in ``grid``'s flat order (invalid points anything).
+        grid: the claimed layout.
+    Returns:
+        False when the sampled returns beyond 1 m (horizontally) do not sweep one turn;
+        True also when fewer than 16 of them have data (the row check refuses those).
+    """
+    cos_c, sin_c = _column_angles(grid.cols)
+    coherence, n = _checks.sweep_coherence(xyz, grid_sample(grid), cos_c, sin_c,
+                                           _SWEEP_MIN_RANGE_M)
+    if n < 16:
+        return True
+    return bool(coherence >= _MIN_SWEEP_COHERENCE)
 
 
 def rows_form_image(med: npt.NDArray[np.float64], spread: npt.NDArray[np.float64],
