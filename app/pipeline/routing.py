@@ -90,6 +90,13 @@ class Assessment:
                 and self.distance_ok)
 
     @property
+    def rank(self) -> tuple[bool, float, str]:
+        """Order among the profiles a scan matches: the scan's own lidar mode first, then the
+        closest beam layout, then the name (so the choice never depends on load order)."""
+        assert self.structure is not None
+        return (self.structure.other_mode, self.structure.error, self.name)
+
+    @property
     def distance_problem(self) -> str:
         """Why the coordinates are not metres from this sensor, with what to do."""
         return (f"{self.distance_seen}, beyond its {self.max_range_m:g} m range: "
@@ -121,7 +128,7 @@ def compare(structure: ScanStructure, layout: BeamLayout) -> Match:
             # Another lidar mode of the same sensor: the beams are what matter, say so.
             m = compare_rows(structure.row_elevations, layout)
             return Match(m.ok, m.detail + f" ({structure.grid.cols} columns, the layout's "
-                                          f"mode has {layout.columns})")
+                                          f"mode has {layout.columns})", m.error, True)
         return compare_rows(structure.row_elevations, layout)
     if structure.ring_elevations is not None:
         return compare_rows(structure.ring_elevations, layout)
@@ -203,7 +210,9 @@ def route(
         return _no_returns_decision(profiles, structure, why)
     found = [assess(n, p, structure, scan, evidence, check_units=intensity_scale is None)
              for n, p in profiles.items()]
-    matches = [a for a in found if a.matches]
+    # The closest layout wins, not the first name: a profile onboarded from a sensor's own
+    # metadata gets that sensor's scans although a shipped profile of its model matches too.
+    matches = sorted((a for a in found if a.matches), key=lambda a: a.rank)
     if not matches and all(a.structure is None or a.structure.ok is None for a in found):
         # A handful of returns (a degenerate upload): no sensor can be told from them, and
         # refusing would not make them labelable; said so in the decision.

@@ -26,6 +26,7 @@ its beams are seen and at most 1 % of the returns lie more than 1° beyond its s
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -171,6 +172,12 @@ class Match:
     ok: bool | None
     #: What was compared and the numbers ("rows: median |Δ| 0.17°, p90 0.41°").
     detail: str
+    #: How far the scan is from the layout, to rank the layouts it matches (lower is
+    #: closer): rows and rings the median |Δ elevation| in degrees, a cloud the share of
+    #: returns away from every beam. Comparable between layouts for one scan only.
+    error: float = math.inf
+    #: A range image of another lidar mode (column count) than the layout's.
+    other_mode: bool = False
 
 
 def compare_rows(measured_deg: npt.ArrayLike, layout: BeamLayout) -> Match:
@@ -190,7 +197,7 @@ def compare_rows(measured_deg: npt.ArrayLike, layout: BeamLayout) -> Match:
     med, p90 = float(np.median(d)), float(np.percentile(d, 90))
     ok = med <= ROW_MEDIAN_TOL_DEG and p90 <= ROW_P90_TOL_DEG
     return Match(ok, f"{layout.beams} beams, row elevations within median {med:.2f} deg / "
-                     f"p90 {p90:.2f} deg of the expected")
+                     f"p90 {p90:.2f} deg of the expected", med)
 
 
 def beam_tolerances(elevations_deg: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -229,4 +236,4 @@ def compare_cloud(elevations_deg: npt.NDArray[np.float64], layout: BeamLayout) -
     )
     return Match(ok, f"{hit:.0%} of the returns at the {layout.beams} expected beam "
                      f"elevations, {coverage:.0%} of those beams seen, {outside:.1%} outside "
-                     "their span")
+                     "their span", 1.0 - hit)
