@@ -125,6 +125,17 @@ class BodyLimitMiddleware:
                 "body uncompressed (identity; chunked transfer is fine)",
             )
             return
+        expect = headers.get("expect")
+        if expect is not None and expect.strip().lower() not in ("", "100-continue"):
+            # RFC 9110 §10.1.1: 100-continue is the one expectation defined; any other was
+            # taken as met (a 200 to "Expect: 200-ok"), which a client may rely on.
+            count_error("expectation_failed")
+            await send_json_error(
+                send, 417,
+                f"Expect {quoted(expect, 40)} cannot be met; the one expectation this service "
+                "knows is 100-continue (or send no Expect header)",
+            )
+            return
         declared = (headers.get("content-length") or "").strip()
         # ASCII digits only: str.isdigit() also accepts "²" and the like, which int() refuses.
         if declared.isascii() and declared.isdigit() and int(declared) > limit:

@@ -124,3 +124,24 @@ def test_a_repeated_content_type_over_http(store_dir: Path) -> None:
         resp = c.post("/segment", content=b"\0" * 32, headers=[
             ("Content-Type", "application/x-npy"), ("Content-Type", "application/octet-stream")])
     assert_error(resp, 400, contains="more than one Content-Type header")
+
+
+def test_an_expectation_other_than_100_continue_is_a_417() -> None:
+    """``Expect: 200-ok`` was taken as met (a 200); 100-continue, in any case, still passes."""
+    app = BodyLimitMiddleware(_read_all, max_body_bytes=100)
+    for value in (b"200-ok", b"100-continue, foo", b"\xff"):
+        sent, calls = _run(app, [(b"expect", value)], [b"x"])
+        assert calls == 0 and sent[0]["status"] == 417, value
+        assert (b"connection", b"close") in sent[0]["headers"]
+        assert "cannot be met" in json.loads(sent[1]["body"])["error"]
+    for value in (b"100-continue", b"100-Continue ", b"100-CONTINUE", b""):
+        sent, _ = _run(app, [(b"expect", value)], [b"x"])
+        assert sent[0]["status"] == 200, value
+
+
+def test_an_unknown_expectation_over_http(store_dir: Path) -> None:
+    with TestClient(create_app(make_settings(store_dir))) as c:
+        resp = c.post("/segment", content=b"\0" * 32, headers={
+            "Content-Type": "application/x-npy", "Expect": "200-ok"})
+        assert_error(resp, 417, contains="Expect '200-ok' cannot be met")
+        assert c.get("/healthz", headers={"Expect": "100-continue"}).status_code == 200
