@@ -16,7 +16,7 @@ TEST_SYSTEM_PKGS := chromium fonts-dejavu-core
 CONSTRAINTS := constraints.txt
 
 .PHONY: bootstrap system-deps build-deps apt-packages test-system-deps venv install install-test serve test lint typecheck \
-        model-store feature-audit bench bench-fit soak screenshots clean docker-build docker-check lock
+        model-store feature-audit model-audit bench bench-fit soak screenshots clean docker-build docker-check lock
 
 # Installs the Debian packages named in $(1) that are missing (root or sudo). Another apt run
 # (a fresh machine's unattended upgrades, a second make) holds apt's locks for a while, and
@@ -114,6 +114,11 @@ screenshots: install-test
 # across recordings/sensors (~15 minutes on 2 cores); writes bench/feature_audit.json.
 feature-audit: install-test
 	$(FIT_ENV) $(PY) -m app.fitting.feature_audit --data $(DATA) --out bench/feature_audit.json
+
+# How the fused model's settings were checked: one changed at a time and two more seeds, on the
+# same protocols (~35 minutes, one core); writes bench/model_audit.json.
+model-audit: install-test
+	$(FIT_ENV) $(PY) -m app.fitting.feature_audit --models --data $(DATA) --out bench/model_audit.json
 
 bench: install-test
 	$(PY) -m bench.run --data $(DATA) --out bench/results.json

@@ -16,6 +16,12 @@ Selection rule (applied by hand when the defaults were set, recorded here): the 
 best OS1 blocks that does not lose on ``kitti_to_os1``; for the HDL-64E the best KITTI blocks.
 The coarse copies (``FusedConfig.coarse_copies``, set ``default, no coarse copies`` without
 them): kept where they do not lose on ``os1_blocks`` and gain on ``os1_blocks_coarser``.
+
+``--models`` (``make model-audit``, bench/model_audit.json) runs the same protocols on the
+default features with one setting of the fused configuration changed at a time
+(:data:`MODEL_SETS`: class weights, weight decay, width, rows per class, smoothing passes,
+coarse copies) and on two more seeds, which say how far a change must move a number before it
+is more than the seed's luck. The same rule applies.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +61,7 @@ from app.pipeline.features import (
     TRANSFERABLE_FEATURES,
     FeatureParams,
 )
+from app.pipeline.fused import SmoothingParams
 from app.pipeline.segmenter import Segmenter
 from app.profiles import builtin_profiles
 
@@ -69,6 +76,21 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "catalogue": FEATURE_NAMES,
     "catalogue-position (transferable)": TRANSFERABLE_FEATURES,
     NO_COPIES: DEFAULT_FEATURES,
+}
+
+#: The model candidates (``--models``): the default features, one :class:`FusedConfig` setting
+#: changed from the shipped one each (name -> overrides); the seeds measure the noise.
+MODEL_SETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "seed 1": {"seed": 1},
+    "seed 2": {"seed": 2},
+    "class weights ^0.25": {"class_weight_power": 0.25},
+    "class weights ^1 (balanced)": {"class_weight_power": 1.0},
+    "l2 1e-3": {"l2": 1e-3},
+    "64 hidden units": {"hidden": (64,)},
+    "24,000 rows per class": {"max_rows_per_class": 24000},
+    "2 smoothing passes": {"smoothing": SmoothingParams(passes=2)},
+    "coarse copies 2x and 3x": {"coarse_copies": (2, 3)},
 }
 
 
@@ -88,8 +110,20 @@ def _cross(model_cfg: FusedConfig, train: Sequence[LabelledScan],
     return {k: {"miou": v["miou"], "iou": v["iou"]} for k, v in scorer.result().items()}
 
 
-def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS)) -> dict[str, Any]:
-    """The four protocols for every named feature set (see the module docstring)."""
+def _describe(value: Any) -> Any:
+    """A configuration override as JSON (tuples as lists, smoothing as its fields)."""
+    if isinstance(value, SmoothingParams):
+        return value.to_dict()
+    return list(value) if isinstance(value, tuple) else value
+
+
+def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS),
+          models: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    """The four protocols for every named feature set, or with ``models`` for every named
+    configuration override of the default features (see the module docstring)."""
+    candidates: dict[str, tuple[tuple[str, ...], Mapping[str, Any]]] = (
+        {name: (FEATURE_SETS[name], {}) for name in sets} if models is None
+        else {name: (DEFAULT_FEATURES, over) for name, over in models.items()})
     profiles = builtin_profiles()
     ouster, hdl = profiles["ouster-os1-64"], profiles["velodyne-hdl64e"]
     (os_scan, os_labels), = load_pairs([(str(data / OS1_SCAN), str(data / OS1_LABELS))])
@@ -109,12 +143,11 @@ def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS)) -> dict[str, An
         "kitti_to_os1": "fitted on SemanticKITTI seq00 frames 0-2, scored on RELLIS os1/000001",
         "os1_to_kitti": "fitted on RELLIS os1/000001, scored on SemanticKITTI seq00 0-2",
     }, "sets": {}}
-    for name in sets:
-        names = FEATURE_SETS[name]
+    for name, (names, over) in candidates.items():
         copies: tuple[int, ...] = () if name == NO_COPIES else FusedConfig().coarse_copies
-        cfg = FusedConfig(features=names, coarse_copies=copies)
-        kcfg = FusedConfig(features=names, params=FeatureParams(target_cols=1024),
-                           coarse_copies=copies)
+        cfg = FusedConfig(**{"features": names, "coarse_copies": copies, **over})
+        kcfg = FusedConfig(**{"features": names, "params": FeatureParams(target_cols=1024),
+                              "coarse_copies": copies, **over})
         val_os = fit_fused_streaming(FusedPlan(ouster, None, cfg, BLOCKS), os_items,
                                      final=False).validation
         v_os = val_os["fused_smoothed"]
@@ -122,6 +155,8 @@ def audit(data: Path, sets: Sequence[str] = tuple(FEATURE_SETS)) -> dict[str, An
                                   final=False).validation["fused_smoothed"]
         out["sets"][name] = {
             "features": list(names),
+            **({"config": {k: _describe(v) for k, v in over.items()}} if models is not None
+               else {}),
             "os1_blocks": {k: v_os[k]["miou"] for k in ("paper_protocol", "all_labelled")},
             "os1_blocks_coarser": {k: v["paper_protocol"]["miou"]
                                    for k, v in val_os["coarser_sampling"].items()
@@ -140,11 +175,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="../shared/data")
     p.add_argument("--out", default="bench/feature_audit.json")
-    p.add_argument("--set", action="append", choices=sorted(FEATURE_SETS),
+    p.add_argument("--set", action="append", choices=sorted({*FEATURE_SETS, *MODEL_SETS}),
                    help="audit only these sets (default: all)")
+    p.add_argument("--models", action="store_true",
+                   help="audit the model candidates (MODEL_SETS) instead of the feature sets")
     args = p.parse_args(argv)
+    known = MODEL_SETS if args.models else FEATURE_SETS
+    chosen = args.set or list(known)
+    unknown = [n for n in chosen if n not in known]
+    if unknown:
+        print(f"feature_audit: error: {unknown[0]!r} is not a "
+              f"{'model' if args.models else 'feature'} set; choose from {sorted(known)}",
+              file=sys.stderr)
+        return 2
     try:
-        result = audit(Path(args.data), args.set or tuple(FEATURE_SETS))
+        result = (audit(Path(args.data), models={n: MODEL_SETS[n] for n in chosen})
+                  if args.models else audit(Path(args.data), chosen))
     except LidarSegError as exc:
         print(f"feature_audit: error: {exc}", file=sys.stderr)
         return 2
