@@ -157,7 +157,7 @@ def columns_sweep_one_turn(xyz: F32, grid: Grid) -> bool:
     the azimuth of column c is ``θ0 + off_r ± 2π c / cols`` (``off_r`` the beam's stagger,
     within a few degrees), so the sampled returns' horizontal directions turned back by
     ``∓ 2π c / cols`` all point the same way and add up to nearly their number
-    (:func:`app.pipeline.kernels.checks.sweep_coherence`, ~0.03 ms on the check's ~8k
+    (:func:`app.pipeline.kernels.checks.sweep_coherence`, ~0.04 ms on the check's ~8k
     points). Measured: 0.993-1.000 on every real Ouster frame here (RELLIS OS1-64;
     ouster-sdk OS0-32, OS0-128, OS1-32, OS1-64, OS1-128, OS2-32, OS2-128, staggered and
     destaggered; pcap and OSF frames, one with 384 of its 1,024 columns); 0.05-0.20 with the

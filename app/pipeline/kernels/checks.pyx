@@ -8,8 +8,8 @@
 * ``count_returns``: the points with a return, 0.5 ms against 1.1 ms of column-wise numpy
   passes per OS1-64 scan.
 * ``sweep_coherence``: do the columns of a claimed range image sweep one turn of azimuth
-  (``geometry.columns_sweep_one_turn``)? 0.03 ms against 0.21 ms of numpy passes on a
-  quarter of the points.
+  (``geometry.columns_sweep_one_turn``)? 0.04 ms on the check's ~8k sampled points, against
+  0.21 ms of numpy passes on a quarter of them.
 """
 
 from libc.math cimport NAN, asin, fabs, isfinite, sqrt
