@@ -11,7 +11,7 @@ import numpy.typing as npt
 from app.pipeline.geometry.organised import DEFAULT_METHOD, _organised_flat
 from app.pipeline.geometry.points import F32, Bool, Index
 from app.pipeline.geometry.rings import _MAX_SHARED_FRACTION, projected_normals
-from app.pipeline.geometry.stagger import _SAMPLE_COLS
+from app.pipeline.geometry.stagger import _SAMPLE_COLS, _sweep
 from app.pipeline.geometry.unorganised import unorganised_normals
 from app.pipeline.kernels import checks as _checks
 from app.profiles import NormalParams
@@ -86,11 +86,16 @@ _MIN_SWEEP_COHERENCE = 0.8
 _SWEEP_MIN_RANGE_M = 1.0
 
 
+def _sample_stride(cols: int) -> int:
+    """The column step of :func:`grid_sample`: every (cols // 128)-th column."""
+    return max(1, cols // (2 * _SAMPLE_COLS))
+
+
 @functools.lru_cache(maxsize=32)
 def grid_sample(grid: Grid, row_step: int = 1) -> Index:
     """(rows / row_step, S) flat point indices of every (cols // 128)-th column of every
     ``row_step``-th row of ``grid`` (read-only, cached)."""
-    stride = max(1, grid.cols // (2 * _SAMPLE_COLS))
+    stride = _sample_stride(grid.cols)
     flat = np.arange(grid.size, dtype=np.intp)
     out = np.ascontiguousarray(grid.to_image(flat)[::row_step, ::stride])
     out.setflags(write=False)
@@ -140,8 +145,8 @@ def grid_is_plausible(xyz: F32, grid: Grid) -> bool:
 @functools.lru_cache(maxsize=32)
 def _column_angles(cols: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """cos and sin (S,) of 2π c / cols for the columns c that :func:`grid_sample` takes."""
-    phi = 2.0 * np.pi * np.arange(0, cols, max(1, cols // (2 * _SAMPLE_COLS))) / cols
-    out = (np.cos(phi), np.sin(phi))
+    turn = _sweep(cols, _sample_stride(cols))  # exp(-i 2π c / cols), the destagger's sweep
+    out = (np.ascontiguousarray(turn.real), np.ascontiguousarray(-turn.imag))
     for a in out:
         a.setflags(write=False)
     return out
